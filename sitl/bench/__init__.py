@@ -1,0 +1,1 @@
+"""rov-bench: benchmarks that print numbers and write JSON (one module per bench)."""

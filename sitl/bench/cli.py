@@ -1,0 +1,60 @@
+"""``rov-bench`` entry point: dispatches to one module per benchmark.
+
+Each bench module in :mod:`sitl.bench` defines ``HELP``, ``add_arguments(parser)`` and
+``run(args) -> int``. Configuration errors end with one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from companion.config import ConfigError
+
+__all__ = ["main", "BENCHES"]
+
+#: bench name -> module implementing it
+BENCHES: dict[str, str] = {
+    "plant": "sitl.bench.plant",
+    "paper": "sitl.bench.paper",
+    "allocation": "sitl.bench.allocation",
+    "solver": "sitl.bench.solver",
+    "loop": "sitl.bench.loop",
+    "faults": "sitl.bench.faults",
+}
+
+
+def _available() -> dict[str, object]:
+    mods = {}
+    for name, path in BENCHES.items():
+        try:
+            mods[name] = importlib.import_module(path)
+        except ModuleNotFoundError as exc:
+            if exc.name != path:
+                raise
+    return mods
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    mods = _available()
+    parser = argparse.ArgumentParser(prog="rov-bench", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    for name, mod in mods.items():
+        p = sub.add_parser(name, help=getattr(mod, "HELP", ""), description=getattr(mod, "HELP", ""))
+        mod.add_arguments(p)  # type: ignore[attr-defined]
+    args = parser.parse_args(argv)
+    try:
+        return int(mods[args.bench].run(args) or 0)  # type: ignore[attr-defined]
+    except ConfigError as exc:
+        print(f"rov-bench: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rov-bench: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

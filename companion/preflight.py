@@ -1,0 +1,105 @@
+"""Preflight: can this vehicle be controlled safely by the companion? (ardusub-facts.md)
+
+Works on a plain ``{name: value}`` dict of the vehicle's parameters so it can be tested without
+a link. ArduSub 4.5 names (``SYSID_MYGCS``) and 4.7 names (``MAV_GCS_SYSID``) are both accepted.
+A refusal is one line that says exactly which parameter to change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["PreflightError", "VehicleSetup", "check_vehicle", "PARAMS_TO_READ", "MOTOR_FUNCTION_BASE",
+           "RCIN_FUNCTION_BASE", "GCS_SYSID_NAMES"]
+
+MOTOR_FUNCTION_BASE = 32   #: SERVOn_FUNCTION = 33..40 is Motor1..Motor8 (SRV_Channel.h)
+RCIN_FUNCTION_BASE = 50    #: SERVOn_FUNCTION = 51..66 is RCIN1..RCIN16; passthrough uses RCIN9..16
+GCS_SYSID_NAMES = ("SYSID_MYGCS", "MAV_GCS_SYSID")   #: ArduSub 4.5, 4.7
+
+PARAMS_TO_READ = (
+    ["FRAME_CONFIG", "RC_OVERRIDE_TIME", "FS_GCS_ENABLE"]
+    + [f"SERVO{n}_FUNCTION" for n in range(1, 9)]
+    + [f"MOT_{n}_DIRECTION" for n in range(1, 9)]
+)
+
+
+class PreflightError(RuntimeError):
+    """The vehicle cannot be controlled safely; the message is the one-line fix."""
+
+
+@dataclass(frozen=True)
+class VehicleSetup:
+    """What preflight learned: which servo output drives which motor, and the motor directions."""
+
+    servo_of_motor: dict[int, int]        # motor 1..8 -> servo output 1..8
+    original_functions: dict[int, int]    # servo output -> SERVOn_FUNCTION found (to restore)
+    motor_directions: tuple[int, ...]     # MOT_1..8_DIRECTION
+    override_timeout: float               # RC_OVERRIDE_TIME, s
+    gcs_sysid: int
+    warnings: tuple[str, ...] = ()
+
+
+def _get(params: dict[str, float], name: str) -> float:
+    if name not in params:
+        raise PreflightError(f"preflight: parameter {name} could not be read from the vehicle")
+    return float(params[name])
+
+
+def check_vehicle(params: dict[str, float], *, source_system: int = 255,
+                  output: str = "passthrough", max_override_timeout: float = 10.0) -> VehicleSetup:
+    """Check the parameters; raise :class:`PreflightError` with the fix, or return the setup."""
+    warnings: list[str] = []
+    frame = _get(params, "FRAME_CONFIG")
+    if int(frame) != 2:
+        raise PreflightError(
+            f"preflight: FRAME_CONFIG = {int(frame)}: set FRAME_CONFIG = 2 (VECTORED_6DOF, the BlueROV2 Heavy)")
+    gcs_name = next((n for n in GCS_SYSID_NAMES if n in params), None)
+    if gcs_name is None:
+        raise PreflightError("preflight: neither SYSID_MYGCS (ArduSub 4.5) nor MAV_GCS_SYSID (4.7) could be read")
+    gcs = int(params[gcs_name])
+    if gcs != source_system:
+        raise PreflightError(
+            f"preflight: {gcs_name} = {gcs} but the companion sends as system {source_system}: "
+            f"set {gcs_name} = {source_system} or run with --source-system {gcs} "
+            "(ArduSub obeys RC overrides only from its GCS system id)")
+    timeout = _get(params, "RC_OVERRIDE_TIME")
+    if timeout == 0:
+        raise PreflightError("preflight: RC_OVERRIDE_TIME = 0 disables RC overrides: set RC_OVERRIDE_TIME = 1")
+    if timeout < 0:
+        raise PreflightError(
+            "preflight: RC_OVERRIDE_TIME = -1 never times out (thrusters keep the last command if the "
+            "companion dies): set RC_OVERRIDE_TIME = 1")
+    if timeout > max_override_timeout:
+        raise PreflightError(
+            f"preflight: RC_OVERRIDE_TIME = {timeout:g} s is too long to be safe: set RC_OVERRIDE_TIME = 1")
+    dirs = []
+    for n in range(1, 9):
+        d = int(_get(params, f"MOT_{n}_DIRECTION"))
+        if d not in (1, -1):
+            raise PreflightError(f"preflight: MOT_{n}_DIRECTION = {d}: set MOT_{n}_DIRECTION to 1 or -1")
+        dirs.append(d)
+    servo_of_motor: dict[int, int] = {}
+    original: dict[int, int] = {}
+    for s in range(1, 9):
+        fn = int(_get(params, f"SERVO{s}_FUNCTION"))
+        original[s] = fn
+        if MOTOR_FUNCTION_BASE + 1 <= fn <= MOTOR_FUNCTION_BASE + 8:
+            motor = fn - MOTOR_FUNCTION_BASE
+        elif output == "passthrough" and RCIN_FUNCTION_BASE + 9 <= fn <= RCIN_FUNCTION_BASE + 16:
+            # left in passthrough by an earlier run that did not restore: Motor(n) is channel 8+n
+            motor = fn - RCIN_FUNCTION_BASE - 8
+            original[s] = MOTOR_FUNCTION_BASE + motor
+            warnings.append(f"SERVO{s}_FUNCTION = {fn} (RCIN{fn - RCIN_FUNCTION_BASE}) was left in passthrough; "
+                            f"it will be restored to {MOTOR_FUNCTION_BASE + motor} (Motor{motor})")
+        else:
+            raise PreflightError(
+                f"preflight: SERVO{s}_FUNCTION = {fn}: set SERVO{s}_FUNCTION = {MOTOR_FUNCTION_BASE + s} "
+                f"(Motor{s}, the Heavy preset)")
+        if motor in servo_of_motor:
+            raise PreflightError(
+                f"preflight: Motor{motor} is on both SERVO{servo_of_motor[motor]} and SERVO{s}: "
+                f"set SERVO{s}_FUNCTION = {MOTOR_FUNCTION_BASE + s}")
+        servo_of_motor[motor] = s
+    if "FS_GCS_ENABLE" in params and int(params["FS_GCS_ENABLE"]) == 0:
+        warnings.append("FS_GCS_ENABLE = 0: the vehicle will not failsafe if the companion stops heartbeating")
+    return VehicleSetup(servo_of_motor, original, tuple(dirs), timeout, gcs, tuple(warnings))

@@ -1,0 +1,163 @@
+"""The supervisor: the only place that decides whether thrust may leave the companion.
+
+Modes::
+
+    WAIT_LINK -> PREFLIGHT -> STANDBY -> ACTIVE -> RELEASING -> STANDBY
+                                           \\-> RELEASING -> FAILSAFE -> STANDBY
+
+- WAIT_LINK: no heartbeat from the vehicle (or it was lost).
+- PREFLIGHT: parameters are being read and checked.
+- STANDBY: ready; engages on a *fresh* request (the pilot selects the engage mode while armed, or
+  ``--engage-now`` once) with fresh telemetry and a position source.
+- ACTIVE: the controller's PWM is sent.
+- RELEASING: neutral is sent and the SERVO functions are restored; then STANDBY, or FAILSAFE when
+  the release was caused by a fault.
+- FAILSAFE: neutral; cleared to STANDBY once the operator withdraws the engage request (mode
+  change or disarm), so that control never resumes by itself.
+
+Every transition is logged with its reason. Anything but ACTIVE means neutral PWM.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from enum import Enum
+
+__all__ = ["Mode", "Inputs", "Supervisor", "OPERATOR_CAUSES"]
+
+log = logging.getLogger(__name__)
+
+
+class Mode(str, Enum):
+    WAIT_LINK = "WAIT_LINK"
+    PREFLIGHT = "PREFLIGHT"
+    STANDBY = "STANDBY"
+    ACTIVE = "ACTIVE"
+    RELEASING = "RELEASING"
+    FAILSAFE = "FAILSAFE"
+
+
+#: release causes that are the operator's decision (not a fault): back to STANDBY, not FAILSAFE
+OPERATOR_CAUSES = frozenset({"pilot mode change", "disarmed", "stop requested", "mission complete"})
+
+
+@dataclass
+class Inputs:
+    """What the supervisor knows at one tick (all booleans already judged by their owners)."""
+
+    link_alive: bool = False
+    preflight_done: bool = False
+    armed: bool = False
+    engage_requested: bool = False   # pilot is in the engage mode (or --engage-now pending)
+    telemetry_fresh: bool = False
+    position_available: bool = False
+    controller_ok: bool = True       # last solve converged and everything finite
+    limits_ok: bool = True           # depth / area / tilt
+    limit_reason: str = ""
+    stop_requested: bool = False
+    release_done: bool = False       # neutral sent and SERVO functions restored
+
+
+@dataclass
+class Supervisor:
+    mode: Mode = Mode.WAIT_LINK
+    reason: str = "start"
+    transitions: list[tuple[Mode, Mode, str]] = field(default_factory=list)
+    release_cause: str = ""
+    _request_seen_idle: bool = False   # an engage request must rise while we are in STANDBY
+
+    @property
+    def may_thrust(self) -> bool:
+        """True only in ACTIVE: every other mode sends neutral."""
+        return self.mode is Mode.ACTIVE
+
+    def _go(self, mode: Mode, reason: str) -> None:
+        if mode is self.mode:
+            return
+        log.info("supervisor: %s -> %s (%s)", self.mode.value, mode.value, reason)
+        self.transitions.append((self.mode, mode, reason))
+        self.mode, self.reason = mode, reason
+
+    def _release(self, cause: str) -> None:
+        self.release_cause = cause
+        self._go(Mode.RELEASING, cause)
+
+    def release_cause_for(self, i: Inputs) -> str | None:
+        """The first reason to stop thrusting now, or None."""
+        if i.stop_requested:
+            return "stop requested"
+        if not i.link_alive:
+            return "heartbeat lost"
+        if not i.armed:
+            return "disarmed"
+        if not i.engage_requested:
+            return "pilot mode change"
+        if not i.telemetry_fresh:
+            return "stale telemetry"
+        if not i.position_available:
+            return "no position source"
+        if not i.controller_ok:
+            return "controller failure"
+        if not i.limits_ok:
+            return f"limit: {i.limit_reason}" if i.limit_reason else "limit"
+        return None
+
+    def update(self, i: Inputs) -> Mode:
+        """Advance the state machine by one tick and return the new mode."""
+        m = self.mode
+        if m is Mode.ACTIVE:
+            cause = self.release_cause_for(i)
+            if cause is not None:
+                self._release(cause)
+            return self.mode
+        if m is Mode.RELEASING:
+            if i.release_done or not i.link_alive:
+                if not i.link_alive:
+                    self._go(Mode.WAIT_LINK, f"released ({self.release_cause}); link lost")
+                elif self.release_cause in OPERATOR_CAUSES:
+                    self._go(Mode.STANDBY, f"released ({self.release_cause})")
+                else:
+                    self._go(Mode.FAILSAFE, f"released after fault: {self.release_cause}")
+                self._request_seen_idle = False
+            return self.mode
+        if not i.link_alive:
+            self._go(Mode.WAIT_LINK, "no heartbeat from the vehicle")
+            return self.mode
+        if m is Mode.WAIT_LINK:
+            self._go(Mode.PREFLIGHT, "vehicle heartbeat received")
+            return self.mode
+        if m is Mode.PREFLIGHT:
+            if i.preflight_done:
+                self._request_seen_idle = False
+                self._go(Mode.STANDBY, "preflight passed")
+            return self.mode
+        if m is Mode.FAILSAFE:
+            if not i.engage_requested or not i.armed:
+                self._request_seen_idle = True   # the request is absent right now
+                self._go(Mode.STANDBY, "operator cleared the failsafe")
+            return self.mode
+        # STANDBY: engage only on a request that was absent at some tick while in STANDBY
+        if not (i.engage_requested and i.armed):
+            self._request_seen_idle = True
+            return self.mode
+        if not self._request_seen_idle:
+            return self.mode
+        if i.stop_requested:
+            return self.mode
+        if not i.telemetry_fresh:
+            log.warning("engage refused: telemetry is stale")
+            return self.mode
+        if not i.position_available:
+            log.warning("engage refused: no position source (LOCAL_POSITION_NED); trajectory tasks need one")
+            return self.mode
+        if not i.limits_ok:
+            log.warning("engage refused: %s", i.limit_reason or "limit")
+            return self.mode
+        self._go(Mode.ACTIVE, "engaged by the operator")
+        return self.mode
+
+    def link_lost(self) -> None:
+        """Called when the vehicle disappears outside ACTIVE (e.g. restart)."""
+        if self.mode is not Mode.ACTIVE:
+            self._go(Mode.WAIT_LINK, "heartbeat lost")

@@ -62,3 +62,25 @@ def test_disturbances():
                                   0.2 * np.sin(5 * t), 0.1 * np.sin(5 * t)])
     assert load_condition("model").controller_model_scale == 0.8
     assert np.allclose(Disturbance(load_condition("model"))(1.0), 0)
+
+
+def test_waypoints_and_hold_after():
+    from companion.config import Section
+    from companion.reference import HoldAfter, parse_waypoints
+
+    sec = Section({"waypoints": [{"p": [0, 0, 0]}, {"p": [3, 4, 0], "speed": 0.5},
+                                 {"p": [3, 4, 2], "speed": 1.0}]}, "mission.yaml", "mission")
+    wp = parse_waypoints(sec)
+    assert wp.duration == pytest.approx(10 + 2)
+    p, v, _ = wp.sample(np.array([0.0, 5.0, 11.0, 20.0]))
+    assert np.allclose(p[1], [1.5, 2.0, 0]) and np.allclose(v[1], [0.3, 0.4, 0])
+    assert np.allclose(p[2], [3, 4, 1]) and np.allclose(v[2], [0, 0, 1])
+    assert np.allclose(p[3], [3, 4, 2]) and np.allclose(v[3], 0)
+    held = HoldAfter(load_trajectory("sine"), 10.0)
+    p, v, a = held.sample(np.array([5.0, 15.0]))
+    assert np.allclose(p[1], load_trajectory("sine").position(10.0)) and np.allclose(v[1], 0)
+    bad = Section({"waypoints": [{"p": [0, 0, 0]}, {"p": [1, 0, 0], "speed": 9}]}, "m.yaml", "mission")
+    from companion.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"m.yaml: mission.waypoints\[1\].speed"):
+        parse_waypoints(bad)

@@ -1,0 +1,41 @@
+# rov-companion service configuration. On the vehicle this file lives in /etc/rov-companion/.
+# Facts cited from shared/notes/ardusub-facts.md (section numbers in brackets).
+vehicle: vehicle/bluerov2_heavy.yaml     # model + thrusters, relative to the config folder
+link:
+  connect: tcp:127.0.0.1:5777   # BlueOS mavlink-router internal TCP server [7]; rov-sitl: tcp:127.0.0.1:5760
+  source_system: 255            # ArduSub obeys overrides only from SYSID_MYGCS (default 255) [4]
+  source_component: 191         # MAV_COMP_ID_ONBOARD_COMPUTER
+  target_system: 1              # SYSID_THISMAV default [5]
+  target_component: 1
+  heartbeat_timeout: 2.0        # s without a vehicle HEARTBEAT (sent at 1 Hz [8]) = link lost
+  reconnect_period: 2.0         # s between reconnect attempts
+telemetry:
+  attitude_hz: 50               # ATTITUDE rate requested with SET_MESSAGE_INTERVAL [6]
+  position_hz: 50               # LOCAL_POSITION_NED rate requested [6]
+  servo_hz: 10                  # SERVO_OUTPUT_RAW, to watch the outputs
+  stale_after: 0.3              # s: a source older than this releases control
+loop:
+  rate_hz: 20                   # control rate (issue 6 default; rov-bench loop justifies more)
+output:
+  mode: passthrough             # passthrough (SERVO1..8 -> RCIN9..16, channels 9-16) or mixer (channels 1-6)
+  neutral_ticks: 3              # neutral frames sent before the SERVO functions are restored
+  param_timeout: 2.0            # s to see PARAM_VALUE confirm a SERVOn_FUNCTION change
+engage:
+  mode: GUIDED                  # the pilot engages the companion by selecting this ArduSub mode [5]
+limits:
+  max_depth: 100.0              # m (z down), BlueROV2 rated depth; release below this
+  min_depth: -0.5               # m: release if the vehicle is more than 0.5 m above the surface datum
+  max_radius: 200.0             # m horizontal distance from the engage point
+  max_tilt: 1.0                 # rad roll or pitch
+mission:
+  trajectory: sine              # sine | helix | hold | waypoints (config/scenarios/trajectories.yaml)
+  placement: relative           # relative: the trajectory's t=0 point is the pose at engage; absolute
+  duration: 100.0               # s of trajectory, then hold its last point
+  waypoints:                    # used when trajectory = waypoints (relative to the engage pose if relative)
+    - {p: [0.0, 0.0, 0.0]}
+    - {p: [2.0, 0.0, 0.0], speed: 0.3}
+    - {p: [2.0, 2.0, 1.0], speed: 0.3}
+controller:
+  file: controller.yaml         # NMPC + L1 presets
+  preset: tracking
+  l1: true

@@ -38,3 +38,32 @@ restoring:       # eq. (10)
   g: 9.81                  # m/s^2, Table 3; weight W = m g
   buoyancy_ratio: 1.0      # B / W; eq. (10) assumes neutral buoyancy B = m g
   r_b: [0.0, 0.0, -0.02]   # m, centre of buoyancy in body FRD: 2 cm above the CG (paper-notes default)
+
+# Thrusters (companion.thrusters.load_thrusters): eight Blue Robotics T200 in ArduSub's
+# FRAME_CONFIG 2 (VECTORED_6DOF, the Heavy). Geometry from the BlueROV2 Heavy URDF
+# (Robotic-Decision-Making-Lab/blue, blue_description/description/bluerov2_heavy/urdf.xacro) as
+# tabulated in shared/notes/ardusub-facts.md section 2; B = [d; r x d] built from it reproduces the
+# signs of ArduSub's motor-factor table (libraries/AP_Motors/AP_Motors6DOF.cpp), tested.
+thrusters:
+  model: t200
+  curve: thrusters/t200.yaml   # T200 thrust against PWM, Blue Robotics public data (Sept. 2019)
+  motors:                      # position: body FRD, m; direction: unit thrust for a positive output
+    - {motor: 1, position: [0.14, 0.092, 0.0], direction: [-0.707, 0.707, 0.0]}
+    - {motor: 2, position: [0.14, -0.092, 0.0], direction: [-0.707, -0.707, 0.0]}
+    - {motor: 3, position: [-0.15, 0.092, 0.0], direction: [0.707, 0.707, 0.0]}
+    - {motor: 4, position: [-0.15, -0.092, 0.0], direction: [0.707, -0.707, 0.0]}
+    - {motor: 5, position: [0.118, 0.215, -0.064], direction: [0.0, 0.0, 1.0]}
+    - {motor: 6, position: [0.118, -0.215, -0.064], direction: [0.0, 0.0, 1.0]}
+    - {motor: 7, position: [-0.118, 0.215, -0.064], direction: [0.0, 0.0, 1.0]}
+    - {motor: 8, position: [-0.118, -0.215, -0.064], direction: [0.0, 0.0, 1.0]}
+  # MOT_1..8_DIRECTION: ArduSub's default 1. A per-vehicle calibration that Blue Robotics' parameter
+  # sets never overwrite: at run time the companion reads the vehicle's own values and applies them
+  # itself (ThrusterConfig.with_params), since RC passthrough bypasses ArduSub's mixer.
+  motor_directions: [1, 1, 1, 1, 1, 1, 1, 1]
+  failed: []                   # motor numbers the allocation must not use
+
+battery:
+  # V, picks the T200 curve (interpolated between the published 10-20 V curves). Blue Robotics'
+  # 4S lithium-ion battery: 14.8 V nominal, 16.8 V full; 16 V is also the voltage of Blue Robotics'
+  # headline T200 figures (ardusub-facts section 3).
+  voltage: 16.0

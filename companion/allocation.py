@@ -1,0 +1,329 @@
+"""Thrust allocation for the BlueROV2 Heavy: body wrench <-> eight thrusts <-> eight PWM pulses.
+
+The thrust configuration matrix (Fossen 2021, sec. 11.2, fixed thrusters) maps the thrusts
+``f`` (N, along each thruster's direction ``d_i``) to the body wrench ``tau = [X Y Z K M N]``::
+
+    tau = B f,   B = [d_1 ... d_n; r_1 x d_1 ... r_n x d_n]   (6 x n)
+
+Inverse allocation (:class:`Allocator`) solves, with the T200's asymmetric limits at the battery
+voltage ``lower_i <= f_i <= upper_i`` (failed thrusters pinned to 0)::
+
+    minimise ||B f - tau||^2  subject to the bounds
+
+which gives ``B f = tau`` exactly whenever that is feasible. The fast path is the precomputed
+pseudo-inverse (the minimum-norm exact solution); only when it violates a bound does a
+bounded-variable least-squares active-set solve (Stark & Parker 1995) run, on each independent
+block of B separately (for the Heavy: horizontals 1-4 carry X, Y, N; verticals 5-8 carry Z, K, M,
+as ArduSub's two mixer groups), with the pseudo-inverse of every free-column subset precomputed.
+
+:func:`pwm_to_wrench` is the forward map the plant uses: PWM -> T200 curve -> MOT_n_DIRECTION ->
+B f.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Sequence
+
+import numpy as np
+
+from companion.thrusters import T200Curve, ThrusterConfig
+
+__all__ = ["allocation_matrix", "Allocator", "pwm_to_wrench", "BoundedLeastSquares",
+           "AXES"]
+
+log = logging.getLogger(__name__)
+
+AXES = ("X", "Y", "Z", "K", "M", "N")  #: wrench components, body FRD (N, N m)
+_TABLE_MAX_COLS = 12                  # precompute subset pseudo-inverses up to 2**12 subsets
+
+
+def allocation_matrix(cfg: ThrusterConfig) -> np.ndarray:
+    """The 6 x n thrust configuration matrix B = [d_i; r_i x d_i] (Fossen 2021, sec. 11.2).
+
+    Column i is the wrench of 1 N of thrust along thruster i's direction. Failed thrusters keep
+    their column (geometry); the allocator and :func:`pwm_to_wrench` give them zero thrust.
+    """
+    d = cfg.directions
+    return np.vstack([d.T, np.cross(cfg.positions, d).T])
+
+
+def _validated_directions(dirs: Sequence[int] | None, cfg: ThrusterConfig) -> np.ndarray:
+    a = np.asarray(dirs, dtype=float).ravel()
+    if a.size != cfg.n or not np.all(np.abs(a) == 1.0):
+        raise ValueError(f"true_directions = {dirs!r}: must be {cfg.n} values, each 1 or -1")
+    return a
+
+
+def pwm_to_wrench(pwm: Any, cfg: ThrusterConfig, true_directions: Sequence[int] | None = None,
+                  ) -> np.ndarray:
+    """The body wrench (6,) that n PWM pulses produce: tau = B f, f_i = dir_i T(pwm_i).
+
+    ``T`` is the T200 curve at ``cfg.voltage`` (PWM clamped to [1100, 1900]) and ``dir_i`` the
+    motor's real MOT_n_DIRECTION (``true_directions``; default ``cfg.motor_directions``). Failed
+    thrusters give no thrust, nor does a 0 us pulse: ArduPilot's "no output" (e.g. a passthrough
+    channel after RC_OVERRIDE_TIME), on which the ESC stops. 1500 us x n gives exactly 0.
+    """
+    p = np.asarray(pwm, dtype=float).ravel()
+    if p.size != cfg.n:
+        raise ValueError(f"pwm: expected {cfg.n} pulses, got {p.size}")
+    dirs = (np.asarray(cfg.motor_directions, dtype=float) if true_directions is None
+            else _validated_directions(true_directions, cfg))
+    f = cfg.curve.thrust(p) * dirs * cfg.active * (p > 0.0)
+    return cfg.matrix @ f
+
+
+def _blocks(B: np.ndarray, cols: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Independent (rows, cols) blocks of B over the given columns (connected by shared rows)."""
+    nz = np.abs(B) > 1e-12 * max(1.0, float(np.abs(B).max()))
+    remaining = [int(c) for c in cols]
+    out = []
+    while remaining:
+        block_cols = {remaining.pop(0)}
+        block_rows: set[int] = set()
+        grew = True
+        while grew:
+            rows = set(np.flatnonzero(nz[:, sorted(block_cols)].any(axis=1)).tolist())
+            new_cols = {c for c in remaining if nz[sorted(rows), c].any()} if rows else set()
+            grew = bool(new_cols) or rows != block_rows
+            block_rows = rows
+            block_cols |= new_cols
+            remaining = [c for c in remaining if c not in new_cols]
+        out.append((np.array(sorted(block_rows), dtype=int), np.array(sorted(block_cols), dtype=int)))
+    return out
+
+
+class BoundedLeastSquares:
+    """min ||A x - b|| subject to lo <= x <= hi, for a small fixed A (m x k) and fixed bounds.
+
+    Bounded-variable least squares, active-set (Stark & Parker 1995, "Bounded-variable least
+    squares: an algorithm and applications", Comput. Stat. 10:129-141), started from the clipped
+    minimum-norm solution. Each step solves the least-squares problem over the free variables with
+    a precomputed pseudo-inverse (one per free subset, for k <= 12), so a solve is a handful of
+    small matrix-vector products. Rank-deficient A (more thrusters than wrench rows) is fine: the
+    minimum-change step ``x + pinv(A_free) r`` is used.
+    """
+
+    def __init__(self, A: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        A = np.asarray(A, dtype=float)
+        lo = np.asarray(lo, dtype=float).ravel()
+        hi = np.asarray(hi, dtype=float).ravel()
+        m, k = A.shape
+        if lo.size != k or hi.size != k or np.any(lo > hi):
+            raise ValueError("BoundedLeastSquares: bounds must be k values with lo <= hi")
+        self.A, self.lo, self.hi, self.k = A, lo, hi, k
+        self._weights = 1 << np.arange(k)
+        self._scale = float(np.abs(A).max()) if A.size else 1.0
+        self._eps = 1e-12 * max(1.0, float(np.abs(np.concatenate([lo, hi])).max()))
+        if k <= _TABLE_MAX_COLS:
+            masks = np.arange(1 << k)
+            sel = ((masks[:, None] >> np.arange(k)) & 1).astype(bool)
+            self._P: np.ndarray | None = np.linalg.pinv(A[None, :, :] * sel[:, None, :], rcond=1e-10)
+            self._P_all = self._P[-1]
+        else:
+            self._P = None
+            self._cache: dict[int, np.ndarray] = {}
+            self._P_all = np.linalg.pinv(A, rcond=1e-10)
+        # A one-dimensional null space (4 thrusters for 3 wrench rows, as each group of the Heavy):
+        # the exact solutions are x0 + z n, and the bounds cut an interval of z out of that line.
+        self._inv_null: np.ndarray | None = None
+        _, sv, vt = np.linalg.svd(A)
+        rank = int(np.sum(sv > 1e-10 * max(1.0, float(sv[0]) if sv.size else 1.0)))
+        if k - rank == 1 and np.all(np.abs(vt[-1]) > 1e-9):
+            self._null = vt[-1].copy()
+            self._inv_null = 1.0 / self._null
+        self.last_iterations = 0
+
+    def _pinv(self, free: np.ndarray) -> np.ndarray:
+        mask = int(self._weights @ free)
+        if self._P is not None:
+            return self._P[mask]
+        P = self._cache.get(mask)
+        if P is None:
+            P = self._cache[mask] = np.linalg.pinv(self.A * free[None, :], rcond=1e-10)
+        return P
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """The bounded least-squares solution for right-hand side ``b`` (never NaN, within bounds)."""
+        x = self._P_all @ b
+        self.last_iterations = 0
+        if np.maximum(self.lo - x, x - self.hi).max() <= 0.0:
+            return x
+        if self._inv_null is not None:
+            # Minimum-norm exact solution inside the box, if the line x + z n crosses it
+            # (x is orthogonal to n, so the smallest |z| gives the smallest ||f||).
+            a = (self.lo - x) * self._inv_null
+            c = (self.hi - x) * self._inv_null
+            z_lo, z_hi = np.minimum(a, c).max(), np.maximum(a, c).min()
+            if z_lo <= z_hi:
+                z = min(max(0.0, z_lo), z_hi)
+                return np.clip(x + z * self._null, self.lo, self.hi)
+        return self._bvls(b, x)
+
+    def _bvls(self, b: np.ndarray, x_unconstrained: np.ndarray) -> np.ndarray:
+        A, lo, hi, eps = self.A, self.lo, self.hi, self._eps
+        x = np.minimum(np.maximum(x_unconstrained, lo), hi)
+        free = (x > lo + eps) & (x < hi - eps)
+        gtol = 1e-11 * self._scale * (1.0 + float(np.abs(b).max()))
+        tried = np.zeros(self.k, dtype=bool)   # freed, but the step bound it again at once
+        iterations = 0
+        for _ in range(3 * self.k + 5):
+            # Inner loop: least squares over the free variables, stepping back into the box.
+            x_before = x
+            for _ in range(self.k + 1):
+                if not free.any():
+                    break
+                iterations += 1
+                d = self._pinv(free) @ (b - A @ x)
+                z = x + d
+                below = free & (z < lo - eps)
+                above = free & (z > hi + eps)
+                out = below | above
+                if not out.any():
+                    x = np.minimum(np.maximum(z, lo), hi)
+                    break
+                # largest step towards z that stays in the box; the blocking variable gets bound
+                target = np.where(below, lo, hi)
+                alpha = np.where(out, (target - x) / np.where(out, d, 1.0), np.inf)
+                j = int(np.argmin(alpha))
+                x = x + min(max(float(alpha[j]), 0.0), 1.0) * d
+                hit_lo = free & (x <= lo + eps)
+                hit_hi = free & (x >= hi - eps)
+                hit_lo[j] |= bool(below[j])
+                hit_hi[j] |= bool(above[j])
+                x = np.where(hit_lo, lo, np.where(hit_hi, hi, x))
+                free = free & ~(hit_lo | hit_hi)
+            # KKT: a bound variable is optimal when the negative gradient pushes it outwards.
+            if np.abs(x - x_before).max() > eps:
+                tried[:] = False
+            g = A.T @ (b - A @ x)
+            score = np.where(free, 0.0, np.where(x <= lo, g, -g))
+            score[tried] = 0.0
+            j = int(np.argmax(score))
+            if score[j] <= gtol:
+                break
+            free = free.copy()
+            free[j] = True
+            tried[j] = True
+        self.last_iterations = iterations
+        x = np.minimum(np.maximum(x, lo), hi)
+        if not np.isfinite(x).all():   # cannot happen with finite b; never hand out NaN
+            log.warning("bounded allocation produced non-finite thrusts; using the clipped solution")
+            x = np.minimum(np.maximum(np.nan_to_num(x_unconstrained), lo), hi)
+        return x
+
+
+class Allocator:
+    """Inverse allocation wrench -> thrusts -> PWM for one :class:`ThrusterConfig`.
+
+    Per-thruster bounds come from the T200 curve at ``cfg.voltage``: a motor with
+    MOT_n_DIRECTION = +1 gives ``[-max_reverse, +max_forward]`` along its direction, one with -1
+    the mirror ``[-max_forward, +max_reverse]``; failed thrusters ``[0, 0]``.
+    """
+
+    def __init__(self, cfg: ThrusterConfig, curve: T200Curve | None = None) -> None:
+        self.cfg = cfg
+        self.curve = curve if curve is not None else cfg.curve
+        self.B = cfg.matrix
+        self._dirs = np.asarray(cfg.motor_directions, dtype=float)
+        self._active = np.asarray(cfg.active)
+        F, R = self.curve.max_forward, self.curve.max_reverse
+        lower = np.where(self._dirs > 0, -R, -F)
+        upper = np.where(self._dirs > 0, F, R)
+        self.lower = np.where(self._active, lower, 0.0)
+        self.upper = np.where(self._active, upper, 0.0)
+        # Fast path: the minimum-norm exact solution f = P tau over the working thrusters.
+        self._P = np.linalg.pinv(self.B * self._active, rcond=1e-10)
+        self._blocks = []
+        for rows, cols in _blocks(self.B, np.flatnonzero(self._active)):
+            solver = BoundedLeastSquares(self.B[np.ix_(rows, cols)], self.lower[cols], self.upper[cols])
+            self._blocks.append((rows, cols, solver))
+        # thrust -> PWM with MOT_n_DIRECTION (and failed -> neutral) folded into one interpolation
+        self._cmd_sign = self._dirs * self._active
+        self._inv_t, self._inv_p = self.curve.inverse_knots()
+        self._fwd_p, self._fwd_t = self.curve.knots()
+        for a in (self.lower, self.upper, self._P, self._cmd_sign):
+            a.setflags(write=False)
+        self._bounds: tuple[np.ndarray, np.ndarray] | None = None
+        self.last_bounded = False   #: whether the last :meth:`thrusts` needed the bounded solve
+
+    @property
+    def n(self) -> int:
+        return self.cfg.n
+
+    # -- wrench -> thrusts ------------------------------------------------------------------------
+    def thrusts(self, wrench: Any) -> np.ndarray:
+        """Thrusts (n,) in N along each d_i: exact when feasible, else bounded least squares.
+
+        Always within ``[lower, upper]``, failed thrusters at 0, never NaN. A wrench that is not
+        6 finite numbers raises ValueError.
+        """
+        w = np.asarray(wrench, dtype=float).ravel()
+        f = self._P @ w
+        # NaN / inf fail this comparison too and fall through to the checked path.
+        if w.size == 6 and np.maximum(self.lower - f, f - self.upper).max() <= 0.0:
+            self.last_bounded = False
+            return f
+        if w.size != 6 or not np.isfinite(w).all():
+            raise ValueError(f"wrench must be 6 finite numbers, got {wrench!r}")
+        self.last_bounded = True
+        f = np.zeros(self.n)
+        for rows, cols, solver in self._blocks:
+            f[cols] = solver.solve(w[rows])
+        return f
+
+    # -- thrusts -> PWM ---------------------------------------------------------------------------
+    def pwm(self, thrusts: Any) -> np.ndarray:
+        """Integer pulse widths (n,): pwm_i = curve.pwm(dir_i * f_i), MOT_n_DIRECTION applied here.
+
+        Failed motors get neutral. Thrusts beyond a limit clamp to 1100 / 1900 us.
+        """
+        f = np.asarray(thrusts, dtype=float).ravel()
+        if f.size != self.n or not np.isfinite(f).all():
+            raise ValueError(f"thrusts: expected {self.n} finite values, got {thrusts!r}")
+        return np.rint(np.interp(self._cmd_sign * f, self._inv_t, self._inv_p)).astype(np.int64)
+
+    def wrench_to_pwm(self, wrench: Any) -> tuple[np.ndarray, np.ndarray]:
+        """(pwm (n,) int, delivered wrench (6,)): the wrench the integer pulses really produce."""
+        f = self.thrusts(wrench)
+        p = np.rint(np.interp(self._cmd_sign * f, self._inv_t, self._inv_p))
+        delivered = self.B @ (np.interp(p, self._fwd_p, self._fwd_t) * self._cmd_sign)
+        return p.astype(np.int64), delivered
+
+    def delivered(self, pwm: Any) -> np.ndarray:
+        """The wrench (6,) of pulses ``pwm`` on this vehicle (same as :func:`pwm_to_wrench`)."""
+        return pwm_to_wrench(pwm, self.cfg)
+
+    # -- what the thrusters can do ----------------------------------------------------------------
+    def wrench_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(most negative, most positive) achievable pure wrench per axis (6,) each.
+
+        A pure wrench on axis j has all other components 0; solved once by linear programming.
+        """
+        if self._bounds is None:
+            from scipy.optimize import linprog
+
+            lo6, hi6 = np.zeros(6), np.zeros(6)
+            bounds = list(zip(self.lower, self.upper))
+            for j in range(6):
+                others = [k for k in range(6) if k != j]
+                for sign in (1.0, -1.0):
+                    res = linprog(-sign * self.B[j], A_eq=self.B[others], b_eq=np.zeros(5),
+                                  bounds=bounds, method="highs")
+                    best = float(self.B[j] @ res.x) if res.status == 0 else 0.0
+                    if sign > 0:
+                        hi6[j] = max(best, 0.0)
+                    else:
+                        lo6[j] = min(best, 0.0)
+            self._bounds = (lo6, hi6)
+        return self._bounds[0].copy(), self._bounds[1].copy()
+
+    def wrench_limits(self) -> np.ndarray:
+        """Per-axis achievable magnitude (6,): min(|most negative|, most positive), for a box."""
+        lo6, hi6 = self.wrench_bounds()
+        return np.minimum(-lo6, hi6)
+
+    def __repr__(self) -> str:
+        failed = sorted(self.cfg.failed)
+        return (f"Allocator({self.n} thrusters, {self.curve!r}"
+                f"{', failed ' + str(failed) if failed else ''})")

@@ -100,8 +100,10 @@ class BoundedLeastSquares:
     squares: an algorithm and applications", Comput. Stat. 10:129-141), started from the clipped
     minimum-norm solution. Each step solves the least-squares problem over the free variables with
     a precomputed pseudo-inverse (one per free subset, for k <= 12), so a solve is a handful of
-    small matrix-vector products. Rank-deficient A (more thrusters than wrench rows) is fine: the
-    minimum-change step ``x + pinv(A_free) r`` is used.
+    small matrix-vector products. A wide, rank-deficient A (more thrusters than wrench rows) makes
+    the free subproblems non-unique, which can stall an active-set method; the active-set steps
+    therefore minimise ``||A x - b||^2 + mu ||x||^2`` with ``mu = 1e-14 ||A||^2`` (unique
+    subproblems; among equally good solutions the smaller thrusts; the residual moves by ~1e-10).
     """
 
     def __init__(self, A: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
@@ -115,15 +117,15 @@ class BoundedLeastSquares:
         self._weights = 1 << np.arange(k)
         self._scale = float(np.abs(A).max()) if A.size else 1.0
         self._eps = 1e-12 * max(1.0, float(np.abs(np.concatenate([lo, hi])).max()))
+        self.m = m
+        self._P_all = np.linalg.pinv(A, rcond=1e-10)        # fast path: exact minimum norm
+        self._sqrt_mu = 1e-7 * (float(np.linalg.norm(A, 2)) if A.size else 1.0)
+        self._table: tuple[np.ndarray, np.ndarray] | None = None
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         if k <= _TABLE_MAX_COLS:
             masks = np.arange(1 << k)
-            sel = ((masks[:, None] >> np.arange(k)) & 1).astype(bool)
-            self._P: np.ndarray | None = np.linalg.pinv(A[None, :, :] * sel[:, None, :], rcond=1e-10)
-            self._P_all = self._P[-1]
-        else:
-            self._P = None
-            self._cache: dict[int, np.ndarray] = {}
-            self._P_all = np.linalg.pinv(A, rcond=1e-10)
+            sel = ((masks[:, None] >> np.arange(k)) & 1).astype(float)
+            self._table = self._regularised_pinv(sel)
         # A one-dimensional null space (4 thrusters for 3 wrench rows, as each group of the Heavy):
         # the exact solutions are x0 + z n, and the bounds cut an interval of z out of that line.
         self._inv_null: np.ndarray | None = None
@@ -134,14 +136,26 @@ class BoundedLeastSquares:
             self._inv_null = 1.0 / self._null
         self.last_iterations = 0
 
-    def _pinv(self, free: np.ndarray) -> np.ndarray:
+    def _regularised_pinv(self, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For free-column selections ``sel`` (s, k): pinv([A_free; sqrt(mu) I_free]) split into
+        the part acting on the residual (s, k, m) and the part acting on -sqrt(mu) x (s, k, k)."""
+        aug = np.concatenate([self.A[None, :, :] * sel[:, None, :],
+                              self._sqrt_mu * sel[:, None, :] * np.eye(self.k)[None]], axis=1)
+        P = np.linalg.pinv(aug, rcond=1e-12)
+        return (np.ascontiguousarray(P[:, :, :self.m]),
+                np.ascontiguousarray(-self._sqrt_mu * P[:, :, self.m:]))
+
+    def _step(self, free: np.ndarray, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The change of x that solves the regularised subproblem over the free variables."""
         mask = int(self._weights @ free)
-        if self._P is not None:
-            return self._P[mask]
-        P = self._cache.get(mask)
-        if P is None:
-            P = self._cache[mask] = np.linalg.pinv(self.A * free[None, :], rcond=1e-10)
-        return P
+        if self._table is not None:
+            Pb, Px = self._table[0][mask], self._table[1][mask]
+        else:
+            if mask not in self._cache:
+                Pb, Px = self._regularised_pinv(free[None, :].astype(float))
+                self._cache[mask] = (Pb[0], Px[0])
+            Pb, Px = self._cache[mask]
+        return Pb @ (b - self.A @ x) + Px @ x
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """The bounded least-squares solution for right-hand side ``b`` (never NaN, within bounds)."""
@@ -164,6 +178,8 @@ class BoundedLeastSquares:
         A, lo, hi, eps = self.A, self.lo, self.hi, self._eps
         x = np.minimum(np.maximum(x_unconstrained, lo), hi)
         free = (x > lo + eps) & (x < hi - eps)
+        upper = ~free & (x >= hi - eps)            # bound variables: at hi if upper, else at lo
+        x = np.where(free, x, np.where(upper, hi, lo))
         gtol = 1e-11 * self._scale * (1.0 + float(np.abs(b).max()))
         tried = np.zeros(self.k, dtype=bool)   # freed, but the step bound it again at once
         iterations = 0
@@ -174,7 +190,7 @@ class BoundedLeastSquares:
                 if not free.any():
                     break
                 iterations += 1
-                d = self._pinv(free) @ (b - A @ x)
+                d = self._step(free, b, x) * free
                 z = x + d
                 below = free & (z < lo - eps)
                 above = free & (z > hi + eps)
@@ -193,17 +209,19 @@ class BoundedLeastSquares:
                 hit_hi[j] |= bool(above[j])
                 x = np.where(hit_lo, lo, np.where(hit_hi, hi, x))
                 free = free & ~(hit_lo | hit_hi)
+                upper = upper | hit_hi
             # KKT: a bound variable is optimal when the negative gradient pushes it outwards.
             if np.abs(x - x_before).max() > eps:
                 tried[:] = False
-            g = A.T @ (b - A @ x)
-            score = np.where(free, 0.0, np.where(x <= lo, g, -g))
-            score[tried] = 0.0
+            g = A.T @ (b - A @ x) - self._sqrt_mu ** 2 * x
+            score = np.where(free | tried, 0.0, np.where(upper, -g, g))
             j = int(np.argmax(score))
             if score[j] <= gtol:
                 break
             free = free.copy()
             free[j] = True
+            upper = upper.copy()
+            upper[j] = False
             tried[j] = True
         self.last_iterations = iterations
         x = np.minimum(np.maximum(x, lo), hi)
@@ -259,13 +277,12 @@ class Allocator:
         6 finite numbers raises ValueError.
         """
         w = np.asarray(wrench, dtype=float).ravel()
-        f = self._P @ w
-        # NaN / inf fail this comparison too and fall through to the checked path.
-        if w.size == 6 and np.maximum(self.lower - f, f - self.upper).max() <= 0.0:
-            self.last_bounded = False
-            return f
         if w.size != 6 or not np.isfinite(w).all():
             raise ValueError(f"wrench must be 6 finite numbers, got {wrench!r}")
+        f = self._P @ w
+        if np.maximum(self.lower - f, f - self.upper).max() <= 0.0:
+            self.last_bounded = False
+            return f
         self.last_bounded = True
         f = np.zeros(self.n)
         for rows, cols, solver in self._blocks:

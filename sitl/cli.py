@@ -1,0 +1,126 @@
+"""``rov-sitl``: an emulated BlueROV2 Heavy that speaks ArduSub's MAVLink.
+
+Examples::
+
+    rov-sitl                                   # tcp:127.0.0.1:5760, real time, ArduSub 4.5 names
+    rov-sitl --gcs udp:127.0.0.1:14550         # also stream to QGroundControl
+    rov-sitl --scenario current --speed 5 --params /tmp/sub.params --profile 4.7
+    rov-sitl --lockstep                        # time moves only on COMMAND_LONG 31010 (param1 = s)
+
+Configuration errors end with one line on stderr and exit status 2; Ctrl-C or SIGTERM stop it
+cleanly (exit status 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+
+from companion.config import ConfigError
+
+__all__ = ["main", "build_parser"]
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        v = float(value)
+    except ValueError:
+        v = math.nan
+    if not sep or not name or not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be NAME=VALUE, e.g. MOT_3_DIRECTION=-1")
+    return name.strip(), v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rov-sitl", description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Endpoints are pymavlink style: tcp:HOST:PORT (server) or udp:HOST:PORT. "
+               "Binds to 127.0.0.1 unless an endpoint names another address.")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="MAVLink endpoint to serve (repeatable; default tcp:127.0.0.1:5760)")
+    p.add_argument("--gcs", metavar="udp:HOST:PORT", help="also send to a GCS, e.g. udp:127.0.0.1:14550")
+    p.add_argument("--scenario", default="none", metavar="NAME",
+                   help="disturbance condition from config/scenarios/conditions.yaml (default none)")
+    p.add_argument("--speed", type=float, default=1.0, metavar="K",
+                   help="run K times faster than real time (default 1)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="time advances only when asked (COMMAND_LONG 31010, param1 = seconds)")
+    p.add_argument("--params", metavar="FILE", help="parameter file, loaded and kept up to date")
+    p.add_argument("--profile", default="4.5", choices=["4.5", "4.7"],
+                   help="ArduSub parameter names: 4.5 (BlueOS) or 4.7")
+    p.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE",
+                   help="set a parameter at start (repeatable), e.g. MOT_3_DIRECTION=-1")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random disturbance and noise")
+    p.add_argument("--config", default="sitl.yaml", metavar="FILE",
+                   help="emulator configuration (default config/sitl.yaml)")
+    p.add_argument("--status-period", type=float, default=5.0, metavar="S",
+                   help="seconds between status lines (default 5)")
+    p.add_argument("--duration", type=float, default=0.0, metavar="S",
+                   help="stop after S wall-clock seconds (default: run until Ctrl-C)")
+    p.add_argument("--quiet", action="store_true", help="only warnings and errors")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
+                        format="rov-sitl %(levelname)s: %(message)s")
+    from sitl.emulator import Emulator   # heavy imports after argument parsing
+    if not (math.isfinite(args.status_period) and args.status_period > 0):
+        print("rov-sitl: error: --status-period must be > 0", file=sys.stderr)
+        return 2
+    try:
+        emu = Emulator(config=args.config, listen=args.listen, gcs=args.gcs,
+                       scenario=args.scenario, speed=args.speed, lockstep=args.lockstep,
+                       params_file=args.params, profile=args.profile, seed=args.seed,
+                       params=dict(args.param))
+        emu.start()
+    except ConfigError as exc:
+        print(f"rov-sitl: error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            signal.signal(sig, _on_signal)
+        except ValueError:      # not the main thread (embedded use): rely on --duration
+            pass
+    if not args.quiet:
+        clock = "lockstep (COMMAND_LONG 31010 advances time)" if args.lockstep \
+            else f"{args.speed:g} x real time"
+        print(f"rov-sitl: BlueROV2 Heavy, ArduSub {args.profile} parameters, scenario "
+              f"{args.scenario}, {clock}", flush=True)
+        for url in emu.urls:
+            print(f"rov-sitl: MAVLink on {url}", flush=True)
+        if args.params:
+            print(f"rov-sitl: parameters in {args.params}", flush=True)
+    t_end = time.monotonic() + args.duration if args.duration > 0 else math.inf
+    try:
+        while not stop.is_set() and emu.running:
+            stop.wait(min(args.status_period, max(0.0, t_end - time.monotonic())))
+            if time.monotonic() >= t_end:
+                break
+            if not stop.is_set() and not args.quiet:
+                print(emu.status_line(), flush=True)
+    finally:
+        emu.stop()
+    if emu.error is not None:
+        print(f"rov-sitl: error: simulation failed: {emu.error!r}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        print(f"rov-sitl: stopped at t = {emu.time:.2f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

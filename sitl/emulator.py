@@ -1,0 +1,820 @@
+"""The emulated BlueROV2 Heavy: truth plant + ArduSub behaviour + MAVLink endpoints, one thread.
+
+One physics step (``1 / physics.rate_hz`` simulated seconds)::
+
+    ArduSub.update(t) -> 16 servo PWMs -> thrusters 1..8 (their wired outputs)
+        -> companion.allocation.pwm_to_wrench (T200 curve, the motors' physical directions)
+        -> [optional first-order thruster lag] -> Plant.step(tau) (companion.model, disturbances)
+        -> due telemetry on every link (HEARTBEAT, ATTITUDE, ...), statustexts
+
+Between steps the thread serves the sockets (:class:`sitl.server.Server`). Time runs
+
+- in real time (``speed`` = 1) or ``speed`` x faster, paced on the wall clock, or
+- in lockstep: the simulation stands still until :meth:`Emulator.advance` (in-process) or a
+  ``COMMAND_LONG MAV_CMD_USER_1`` (31010, param1 = seconds, over MAVLink; acknowledged once the
+  time is reached) asks for more. Commands, parameters and overrides are answered while it
+  stands still; telemetry streams only as simulated time passes.
+
+Physical motor directions are the ``MOT_n_DIRECTION`` values at construction (the calibrated
+vehicle, or ``physical_directions``); a later PARAM_SET of MOT_n_DIRECTION changes what
+ArduSub's mixer does, not the motors.
+
+Usage in-process (tests)::
+
+    with Emulator(listen=["tcp:127.0.0.1:0"], lockstep=True) as emu:
+        port = emu.ports[0]          # connect a pymavlink client to tcp:127.0.0.1:<port>
+        emu.advance(1.0)             # one simulated second
+        emu.snapshot().x             # the true state
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from companion.allocation import pwm_to_wrench
+from companion.config import ConfigError, Section, read_yaml
+from companion.model import load_vehicle
+from companion.thrusters import ThrusterConfig, load_thrusters
+from sitl.ardusub import (MAV_RESULT, MODES, N_RC, ArduSub, RcInputConfig, StandinGains)
+from sitl.disturbances import load_condition
+from sitl.params import ParamStore, load_profile
+from sitl.plant import Plant
+from sitl.sensors import (Origin, depth_m, earth_velocity, heading_cdeg, lat_lon, pressure_pa,
+                          wrap_pi)
+from sitl.server import (Endpoint, NetConfig, Peer, RealTimePacer, Server, StreamScheduler,
+                         mavlink2, parse_endpoint)
+
+__all__ = ["SitlConfig", "load_sitl_config", "Emulator", "Snapshot", "MSG_IDS",
+           "MAV_CMD_LOCKSTEP_ADVANCE", "STREAM_GROUPS"]
+
+log = logging.getLogger(__name__)
+
+#: streamed message name -> MAVLink message id
+MSG_IDS: dict[str, int] = {
+    "HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "LOCAL_POSITION_NED": 32,
+    "GLOBAL_POSITION_INT": 33, "SERVO_OUTPUT_RAW": 36, "RC_CHANNELS": 65, "VFR_HUD": 74,
+    "SCALED_PRESSURE2": 137,
+}
+_MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
+#: stream groups (SRn_<group>) and their MAV_DATA_STREAM ids for REQUEST_DATA_STREAM
+STREAM_GROUPS: dict[str, int] = {"RAW_SENS": 1, "EXT_STAT": 2, "RC_CHAN": 3, "RAW_CTRL": 4,
+                                 "POSITION": 6, "EXTRA1": 10, "EXTRA2": 11, "EXTRA3": 12}
+MAV_CMD_LOCKSTEP_ADVANCE = 31010    #: MAV_CMD_USER_1: advance lockstep time by param1 seconds
+
+_CMD = {"ARM_DISARM": 400, "DO_SET_MODE": 176, "SET_MESSAGE_INTERVAL": 511,
+        "GET_MESSAGE_INTERVAL": 510, "REQUEST_MESSAGE": 512, "REQUEST_AUTOPILOT_CAPABILITIES": 520,
+        "DO_SET_SERVO": 183, "PREFLIGHT_REBOOT_SHUTDOWN": 246, "DO_SEND_BANNER": 42428}
+_FORCE_MAGIC = 21196
+_MSG_ID_SET_MODE = 11
+_MSG_ID_AUTOPILOT_VERSION = 148
+# SYS_STATUS sensor bits (MAV_SYS_STATUS_SENSOR): gyro, accel, mag, abs. pressure, rate control,
+# attitude stabilisation, yaw position, z / xy control, motor outputs, AHRS, battery
+_SENSORS_PRESENT = (1 | 2 | 4 | 8 | 0x400 | 0x800 | 0x1000 | 0x2000 | 0x4000 | 0x8000
+                    | 0x200000 | 0x2000000)
+_SENSORS_CONTROL = 0x2000 | 0x4000
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SitlConfig:
+    """config/sitl.yaml, validated (see the file for what each field means)."""
+
+    vehicle: str = "vehicle/bluerov2_heavy.yaml"
+    conditions: str = "scenarios/conditions.yaml"
+    rate_hz: float = 400.0
+    thruster_lag_s: float = 0.0
+    thruster_outputs: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8)
+    x0: tuple[float, ...] = (0.0, 0.0, 1.0) + (0.0,) * 9
+    density: float = 997.0
+    gravity: float = 9.80665
+    atmosphere_pa: float = 101325.0
+    surface_z: float = 0.0
+    water_temperature_c: float = 15.0
+    origin: Origin = Origin(-35.363261, 149.165230, 0.0)
+    rc: RcInputConfig = RcInputConfig()
+    pilot_failsafe: bool = True
+    latency_s: float = 0.0
+    local_position_delay_s: float = 0.0
+    noise: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    streams: tuple[tuple[str, str], ...] = ()
+    heartbeat_hz: float = 1.0
+    max_message_rate_hz: float = 400.0
+    listen: tuple[str, ...] = ("tcp:127.0.0.1:5760",)
+    net: NetConfig = NetConfig()
+    max_lag_s: float = 0.25
+    standin: StandinGains = StandinGains()
+    source: str = ""
+
+
+def load_sitl_config(path: str | os.PathLike[str] = "sitl.yaml") -> SitlConfig:
+    """Read and validate config/sitl.yaml; errors are one-line ConfigErrors."""
+    root = read_yaml(path)
+    root.only(["vehicle", "conditions", "physics", "start", "environment", "origin", "rc_input",
+               "failsafe", "sensors", "streams", "heartbeat_hz", "max_message_rate_hz",
+               "network", "standin"])
+    ph = root.section("physics")
+    ph.only(["rate_hz", "thruster_lag_s", "thruster_outputs"])
+    outs = ph.vector("thruster_outputs", 8, 1, 16)
+    if any(o != int(o) for o in outs):
+        raise ph.fail("thruster_outputs", f"= {outs!r}: must be 8 servo output numbers in [1, 16]")
+    st = root.section("start")
+    st.only(["eta", "nu"])
+    eta = st.vector("eta", 6, -1e4, 1e4)
+    nu = st.vector("nu", 6, -10.0, 10.0)
+    env = root.section("environment")
+    env.only(["water", "density_fresh", "density_sea", "gravity", "atmosphere_pa", "surface_z",
+              "water_temperature_c"])
+    water = env.choice("water", ["fresh", "sea"])
+    density = env.number(f"density_{water}", 900.0, 1100.0)
+    org = root.section("origin")
+    org.only(["lat_deg", "lon_deg", "alt_m"])
+    rc = root.section("rc_input")
+    rc.only(["radio_pwm", "after_override"])
+    radio = rc.vector("radio_pwm", N_RC, 0, 2200)
+    after = rc.choice("after_override", ["radio", "hold"])
+    fs = root.section("failsafe")
+    fs.only(["pilot_input"])
+    sen = root.section("sensors")
+    sen.only(["latency_s", "local_position_delay_s", "noise"])
+    noise = sen.section("noise")
+    noise_keys = ["attitude_rad", "rate_rad_s", "position_m", "velocity_m_s", "pressure_pa"]
+    noise.only(noise_keys)
+    streams = root.section("streams")
+    pairs = []
+    for name in streams.keys():
+        if name not in MSG_IDS or name == "HEARTBEAT":
+            raise streams.fail(name, f"not a streamed message (allowed: "
+                                     f"{', '.join(n for n in MSG_IDS if n != 'HEARTBEAT')})")
+        pairs.append((name, streams.choice(name, list(STREAM_GROUPS))))
+    net = root.section("network")
+    net.only(["listen", "max_clients", "rx_bytes_per_poll", "tx_buffer_bytes", "params_per_step",
+              "udp_peer_timeout_s", "max_lag_s"])
+    listen = net.items("listen")
+    for i, ep in enumerate(listen):
+        if not isinstance(ep, str):
+            raise net.fail(f"listen[{i}]", f"= {ep!r}: must be tcp:HOST:PORT or udp:HOST:PORT")
+        try:
+            parse_endpoint(ep)
+        except ConfigError as exc:
+            raise net.fail(f"listen[{i}]", str(exc)) from None
+    sg = root.section("standin")
+    fields = list(StandinGains.__dataclass_fields__)
+    sg.only(fields)
+    gains = StandinGains(**{k: sg.number(k, 0.0, 100.0, getattr(StandinGains(), k)) for k in fields})
+    return SitlConfig(
+        vehicle=root.string("vehicle"), conditions=root.string("conditions"),
+        rate_hz=ph.number("rate_hz", 10.0, 2000.0),
+        thruster_lag_s=ph.number("thruster_lag_s", 0.0, 5.0),
+        thruster_outputs=tuple(int(o) for o in outs),
+        x0=tuple(eta + nu),
+        density=density, gravity=env.number("gravity", 9.7, 9.9),
+        atmosphere_pa=env.number("atmosphere_pa", 5e4, 1.5e5),
+        surface_z=env.number("surface_z", -1e4, 1e4),
+        water_temperature_c=env.number("water_temperature_c", -5.0, 50.0),
+        origin=Origin(org.number("lat_deg", -89.0, 89.0), org.number("lon_deg", -180.0, 180.0),
+                      org.number("alt_m", -500.0, 9000.0)),
+        rc=RcInputConfig(tuple(int(v) for v in radio), after == "hold"),
+        pilot_failsafe=fs.choice("pilot_input", ["vehicle", "sitl"]) == "vehicle",
+        latency_s=sen.number("latency_s", 0.0, 2.0),
+        local_position_delay_s=sen.number("local_position_delay_s", 0.0, 600.0),
+        noise=tuple(noise.number(k, 0.0, 1e4, 0.0) for k in noise_keys),  # type: ignore[arg-type]
+        streams=tuple(pairs),
+        heartbeat_hz=root.number("heartbeat_hz", 0.1, 50.0),
+        max_message_rate_hz=root.number("max_message_rate_hz", 1.0, 2000.0),
+        listen=tuple(str(e) for e in listen),
+        net=NetConfig(net.integer("max_clients", 1, 256),
+                      net.integer("rx_bytes_per_poll", 256, 1 << 20),
+                      net.integer("tx_buffer_bytes", 1 << 12, 1 << 28),
+                      net.integer("params_per_step", 1, 1000),
+                      net.number("udp_peer_timeout_s", 0.5, 3600.0)),
+        max_lag_s=net.number("max_lag_s", 0.01, 10.0),
+        standin=gains, source=root.file,
+    )
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """A consistent copy of the emulator's state at simulated time ``t``."""
+
+    t: float
+    steps: int
+    x: np.ndarray                 # true 12-state [eta, nu]
+    servo: np.ndarray             # the 16 servo outputs, us (0 = no pulse)
+    thruster_pwm: np.ndarray      # what each of the 8 thrusters receives, us
+    tau: np.ndarray               # body wrench applied in the last step
+    armed: bool
+    mode: int
+    mode_name: str
+    failsafe_pilot: bool
+    failsafe_gcs: bool
+    clients: int
+    rc_in: tuple[int, ...] = field(default=())
+
+    @property
+    def depth(self) -> float:
+        return float(self.x[2])
+
+
+# ---------------------------------------------------------------------------------------------
+# The emulator
+# ---------------------------------------------------------------------------------------------
+class Emulator:
+    """An emulated ArduSub BlueROV2 Heavy on MAVLink endpoints (see the module docstring).
+
+    ``listen``: endpoints (default: config ``network.listen``, i.e. tcp:127.0.0.1:5760; port 0 =
+    ephemeral, see :attr:`ports`). ``gcs``: a UDP GCS to send to. ``scenario``: a disturbance
+    condition name. ``params``: parameter overrides (canonical or profile names), applied after
+    the ``params_file``. ``physical_directions``: the motors' real directions (default: the
+    MOT_n_DIRECTION values at construction). ``failed_thrusters``: motors that give no thrust.
+    """
+
+    def __init__(self, *, config: SitlConfig | str | os.PathLike[str] | None = None,
+                 listen: Sequence[str] | None = None, gcs: str | None = None,
+                 scenario: str = "none", speed: float = 1.0, lockstep: bool = False,
+                 params_file: str | os.PathLike[str] | None = None, profile: str = "4.5",
+                 seed: int = 0, params: Mapping[str, float] | None = None,
+                 physical_directions: Sequence[int] | None = None,
+                 failed_thrusters: Sequence[int] | None = None,
+                 x0: Sequence[float] | None = None) -> None:
+        cfg = config if isinstance(config, SitlConfig) else load_sitl_config(config or "sitl.yaml")
+        self.cfg = cfg
+        if not (math.isfinite(speed) and 0.01 <= speed <= 1000.0):
+            raise ConfigError(f"--speed {speed!r}: must be a number in [0.01, 1000]")
+        self.speed = float(speed)
+        self.lockstep = bool(lockstep)
+        self.dt = 1.0 / cfg.rate_hz
+        self.scenario = scenario
+        # vehicle, thrusters, parameters
+        self.vehicle = load_vehicle(cfg.vehicle)
+        thr = load_thrusters(cfg.vehicle)
+        if failed_thrusters is not None:
+            thr = thr.with_failed(failed_thrusters)
+        self.profile = load_profile(profile)
+        vehicle_params = {f"MOT_{i + 1}_DIRECTION": float(d) for i, d in enumerate(thr.motor_directions)}
+        self.params = ParamStore(self.profile, params_file, params, base=vehicle_params)
+        if physical_directions is None:
+            physical_directions = [1 if self.params.get(f"MOT_{i + 1}_DIRECTION") >= 0 else -1
+                                   for i in range(thr.n)]
+        self.thrusters: ThrusterConfig = thr
+        self.physical_directions = tuple(int(d) for d in physical_directions)
+        pwm_to_wrench(np.full(thr.n, 1500.0), thr, self.physical_directions)   # validates
+        self.sub = ArduSub(self.params, cfg.rc, pilot_failsafe=cfg.pilot_failsafe,
+                           standin=cfg.standin)
+        # the world
+        condition = load_condition(scenario, cfg.conditions)
+        x_init = np.asarray(cfg.x0 if x0 is None else x0, dtype=float)
+        if x_init.shape != (12,) or not np.all(np.isfinite(x_init)):
+            raise ConfigError(f"x0 = {list(x0 or [])!r}: must be 12 finite numbers [eta, nu]")
+        self.plant = Plant(self.vehicle, condition, physics_dt=self.dt, seed=seed, x0=x_init)
+        self._rng = np.random.default_rng(seed + 7919)
+        self._lag_alpha = 1.0 if cfg.thruster_lag_s <= 0 else self.dt / (cfg.thruster_lag_s + self.dt)
+        self.tau = np.zeros(6)
+        self._tau_cmd = np.zeros(6)
+        self._wrench_key: tuple[float, ...] | None = None
+        self.thruster_pwm = np.full(8, 1500.0)
+        n_lat = int(round(cfg.latency_s / self.dt))
+        self._history: deque[np.ndarray] = deque(maxlen=n_lat + 1)
+        self._history.append(self.plant.x.copy())
+        # network
+        eps = [parse_endpoint(e) for e in (listen if listen is not None else cfg.listen)]
+        gcs_ep = parse_endpoint(gcs, out=True, option="--gcs") if gcs else None
+        if len(eps) + (gcs_ep is not None) > 4:
+            raise ConfigError("rov-sitl: at most 4 endpoints (stream-rate parameters SR0..SR3)")
+        self._group_of = dict(cfg.streams)
+        self.server = Server(eps, gcs_ep, cfg.net, self.sub.sysid, self._make_scheduler)
+        self.server.on_connect = self._greet
+        # threading
+        self._lock = threading.RLock()
+        self._cv = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        self._target_steps = 0
+        self._lockstep_acks: list[tuple[Peer, int, int, int]] = []
+        self.pacer: RealTimePacer | None = None
+        self._busy = 0.0
+        self._busy_t0 = time.monotonic()
+        self.load = 0.0
+        self._handlers: dict[str, Callable[[Peer, Any], None]] = {
+            "HEARTBEAT": self._on_heartbeat, "RC_CHANNELS_OVERRIDE": self._on_override,
+            "MANUAL_CONTROL": self._on_manual_control, "COMMAND_LONG": self._on_command_long,
+            "COMMAND_INT": self._on_command_int, "SET_MODE": self._on_set_mode,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read, "PARAM_SET": self._on_param_set,
+            "REQUEST_DATA_STREAM": self._on_request_data_stream,
+        }
+
+    # -- stream rates ------------------------------------------------------------------------------
+    def _group_interval(self, link_index: int, group: str) -> float | None:
+        rate = self.params.get(f"SR{link_index}_{group}")
+        return 1.0 / rate if rate > 0 else None
+
+    def _make_scheduler(self, link_index: int) -> StreamScheduler:
+        defaults: dict[int, float | None] = {MSG_IDS["HEARTBEAT"]: 1.0 / self.cfg.heartbeat_hz}
+        for name, group in self.cfg.streams:
+            defaults[MSG_IDS[name]] = self._group_interval(link_index, group)
+        return StreamScheduler(defaults, 1.0 / self.cfg.max_message_rate_hz)
+
+    def _apply_group_rate(self, link_index: int, group: str) -> None:
+        if link_index >= len(self.server.links):
+            return
+        sched = self.server.links[link_index].scheduler
+        for name, g in self.cfg.streams:
+            if g == group:
+                sched.set_default(MSG_IDS[name], self._group_interval(link_index, group), self.time)
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        """Simulated seconds since boot."""
+        return self.plant.t
+
+    @property
+    def ports(self) -> list[int]:
+        """Bound local ports of the endpoints (after :meth:`start`), in ``listen`` order."""
+        return [link.bound[1] if link.bound else link.endpoint.port for link in self.server.links]
+
+    @property
+    def urls(self) -> list[str]:
+        return [link.url for link in self.server.links]
+
+    def start(self) -> "Emulator":
+        """Open the endpoints and start the simulation thread (ConfigError if a port is taken)."""
+        if self._thread is not None:
+            raise RuntimeError("Emulator already started")
+        self.server.open()
+        self.pacer = RealTimePacer(self.dt, self.speed, self.cfg.max_lag_s)
+        self._thread = threading.Thread(target=self._run, name="rov-sitl", daemon=True)
+        self._thread.start()
+        log.info("ArduSub %s profile, scenario %s, %s, physics %g Hz", self.profile.version,
+                 self.scenario, "lockstep" if self.lockstep else f"{self.speed:g} x real time",
+                 self.cfg.rate_hz)
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the thread and close every socket (idempotent)."""
+        self._stop.set()
+        self.server.wake()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                log.error("simulation thread did not stop within %.1f s", timeout)
+        else:
+            self.server.close()
+
+    def __enter__(self) -> "Emulator":
+        return self.start() if self._thread is None else self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def error(self) -> BaseException | None:
+        return self._error
+
+    # -- lockstep ----------------------------------------------------------------------------------
+    def advance(self, seconds: float, timeout: float | None = None) -> float:
+        """Lockstep: run ``seconds`` of simulated time (whole physics steps) and return the time.
+
+        Blocks until done; telemetry due in that interval has been written to the sockets.
+        """
+        if not self.lockstep:
+            raise RuntimeError("advance() needs Emulator(lockstep=True)")
+        if not (math.isfinite(seconds) and seconds >= 0):
+            raise ValueError(f"advance({seconds!r}): must be >= 0 s")
+        if self._thread is None:
+            raise RuntimeError("advance() before start()")
+        n = int(round(seconds / self.dt))
+        limit = timeout if timeout is not None else 60.0 + 20.0 * seconds
+        deadline = time.monotonic() + limit
+        with self._cv:
+            target = max(self._target_steps, self.plant.steps + n)
+            self._target_steps = target
+        self.server.wake()
+        with self._cv:
+            while self.plant.steps < target:
+                if self._error is not None:
+                    raise RuntimeError(f"rov-sitl thread failed: {self._error!r}")
+                if not self.running:
+                    raise RuntimeError("rov-sitl thread is not running")
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(f"advance({seconds}) did not finish within {limit:.1f} s")
+                self._cv.wait(min(remaining, 0.5))
+            return self.plant.t
+
+    def step_until(self, t: float, timeout: float | None = None) -> float:
+        """Lockstep: advance to simulated time ``t`` (no-op if already there)."""
+        return self.advance(max(0.0, t - self.time), timeout)
+
+    # -- in-process access -------------------------------------------------------------------------
+    def snapshot(self) -> Snapshot:
+        with self._lock:
+            return Snapshot(self.plant.t, self.plant.steps, self.plant.x.copy(),
+                            self.sub.outputs.copy(), self.thruster_pwm.copy(), self.tau.copy(),
+                            self.sub.armed, self.sub.mode, self.sub.mode_name, self.sub.fs_pilot,
+                            self.sub.fs_gcs, len(self.server.peers()), tuple(self.sub.rc.radio_in))
+
+    def get_param(self, name: str) -> float:
+        with self._lock:
+            return self.params.get(name)
+
+    def set_param(self, name: str, value: float) -> float | None:
+        """Set a parameter as a PARAM_SET would (announced to all clients)."""
+        with self._lock:
+            return self._set_param(name, value)
+
+    def call(self, fn: Callable[["Emulator"], Any]) -> Any:
+        """Run ``fn(self)`` in step with the simulation thread (holding its lock)."""
+        with self._lock:
+            return fn(self)
+
+    def status_line(self) -> str:
+        s = self.snapshot()
+        x = s.x
+        rtf = ""
+        if not self.lockstep and self.pacer is not None:
+            rtf = f"  slips {self.pacer.slips}"
+        fs = ("  FAILSAFE " + "+".join(n for n, on in (("pilot", s.failsafe_pilot),
+                                                       ("gcs", s.failsafe_gcs)) if on)
+              if s.failsafe_pilot or s.failsafe_gcs else "")
+        return (f"t={s.t:8.2f} s  {s.mode_name:<9} {'ARMED   ' if s.armed else 'disarmed'}"
+                f"  pos N {x[0]:6.2f} E {x[1]:6.2f} D {x[2]:6.2f} m  yaw {math.degrees(x[5]):6.1f} deg"
+                f"  thr {' '.join(str(int(p)) for p in s.thruster_pwm)}  clients {s.clients}"
+                f"  load {self.load:4.0%}{rtf}{fs}")
+
+    # -- the thread --------------------------------------------------------------------------------
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                if self.lockstep:
+                    if self.plant.steps < self._target_steps:
+                        self._poll(0.0)
+                        self._step()
+                    else:
+                        self._poll(0.002 if self._params_pending() else 0.05)
+                else:
+                    assert self.pacer is not None
+                    w = self.pacer.wait(self.plant.steps)
+                    if w > 0:
+                        self._poll(min(w, 0.05))
+                        continue
+                    self._poll(0.0)
+                    self._step()
+        except BaseException as exc:   # report, never die silently
+            self._error = exc
+            log.exception("simulation thread failed")
+        finally:
+            with self._cv:
+                self._cv.notify_all()
+            self.server.close()
+
+    def _params_pending(self) -> bool:
+        return any(p.param_queue for p in self.server.peers())
+
+    def _poll(self, timeout: float) -> None:
+        self.server.poll(timeout, self._on_message)
+        with self._lock:      # output buffers are only touched under the lock
+            self._send_param_queues()
+            self._send_texts()
+            self.server.flush()
+
+    def _step(self) -> None:
+        t0 = time.perf_counter()
+        with self._cv:
+            now = self.plant.t
+            x = self.plant.x
+            depth = depth_m(x[2], self.cfg.surface_z)
+            needs_v = self.sub.armed and self.sub.mode != MODES["MANUAL"]
+            servo = self.sub.update(now, x, depth, earth_velocity(x) if needs_v else None)
+            pwm = np.array([servo[o - 1] for o in self.cfg.thruster_outputs], dtype=float)
+            self.thruster_pwm = pwm
+            key = tuple(pwm)
+            if key != self._wrench_key:
+                self._tau_cmd = pwm_to_wrench(pwm, self.thrusters, self.physical_directions)
+                self._wrench_key = key
+            self.tau = self.tau + self._lag_alpha * (self._tau_cmd - self.tau)
+            self.plant.step(self.tau)
+            self._history.append(self.plant.x.copy())
+            self._stream()
+            self._send_texts()
+            self._send_param_queues()
+            self._check_lockstep_acks()
+            self.server.flush()
+            if self.plant.steps >= self._target_steps:
+                self._cv.notify_all()
+        self._busy += time.perf_counter() - t0
+        wall = time.monotonic()
+        if wall - self._busy_t0 >= 1.0:
+            self.load = self._busy / (wall - self._busy_t0)
+            self._busy, self._busy_t0 = 0.0, wall
+
+    # -- outgoing ----------------------------------------------------------------------------------
+    def _broadcast(self, msg: Any) -> None:
+        for link in self.server.links:
+            link.send(msg)
+
+    def _send_texts(self) -> None:
+        while self.sub.texts:
+            sev, text = self.sub.texts.pop(0)
+            self._broadcast(mavlink2.MAVLink_statustext_message(sev, text.encode()[:50]))
+
+    def _stream(self) -> None:
+        now = self.plant.t
+        built: dict[int, Any] = {}
+        for link in self.server.links:
+            if not link.peers:
+                continue
+            for msg_id in link.scheduler.due(now):
+                if msg_id not in built:
+                    built[msg_id] = self._build(msg_id)
+                m = built[msg_id]
+                if m is not None:
+                    link.send(m)
+
+    def _sensed(self) -> np.ndarray:
+        """The state telemetry reports: delayed by ``sensors.latency_s``, with noise if set."""
+        x = self._history[0].copy()
+        sa, sr, sp, sv, _ = self.cfg.noise
+        if sa or sr or sp or sv:
+            x[0:3] += self._rng.normal(0.0, sp, 3) if sp else 0.0
+            x[3:6] += self._rng.normal(0.0, sa, 3) if sa else 0.0
+            x[6:9] += self._rng.normal(0.0, sv, 3) if sv else 0.0
+            x[9:12] += self._rng.normal(0.0, sr, 3) if sr else 0.0
+        return x
+
+    def _build(self, msg_id: int) -> Any:
+        """Build one telemetry message for the current time (None: nothing to send yet)."""
+        now = self.plant.t
+        ms = int(now * 1000.0) & 0xFFFFFFFF
+        name = _MSG_NAMES[msg_id]
+        if name == "HEARTBEAT":
+            base, custom, status = self.sub.heartbeat()
+            return mavlink2.MAVLink_heartbeat_message(12, 3, base, custom, status, 3)
+        if name == "SERVO_OUTPUT_RAW":
+            o = [int(v) for v in self.sub.outputs]
+            return mavlink2.MAVLink_servo_output_raw_message(int(now * 1e6) & 0xFFFFFFFF, 0, *o)
+        if name == "RC_CHANNELS":
+            rc = [int(v) for v in self.sub.rc.radio_in] + [0, 0]
+            return mavlink2.MAVLink_rc_channels_message(ms, N_RC, *rc, 255)
+        if name == "SYS_STATUS":
+            enabled = _SENSORS_PRESENT
+            if self.sub.mode == MODES["MANUAL"] or self.sub.mode == MODES["STABILIZE"]:
+                enabled &= ~_SENSORS_CONTROL
+            return mavlink2.MAVLink_sys_status_message(
+                _SENSORS_PRESENT, enabled, _SENSORS_PRESENT, int(min(self.load, 1.0) * 1000),
+                int(self.thrusters.voltage * 1000), -1, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        x = self._sensed()
+        if name == "ATTITUDE":
+            return mavlink2.MAVLink_attitude_message(ms, float(x[3]), float(x[4]),
+                                                     wrap_pi(x[5]), float(x[9]), float(x[10]),
+                                                     float(x[11]))
+        v = earth_velocity(x)
+        if name == "LOCAL_POSITION_NED":
+            if now < self.cfg.local_position_delay_s:
+                return None
+            return mavlink2.MAVLink_local_position_ned_message(
+                ms, float(x[0]), float(x[1]), float(x[2]), float(v[0]), float(v[1]), float(v[2]))
+        depth = depth_m(x[2], self.cfg.surface_z)
+        if name == "GLOBAL_POSITION_INT":
+            lat, lon = lat_lon(self.cfg.origin, float(x[0]), float(x[1]))
+            alt_mm = int(round((self.cfg.origin.alt_m - float(x[2])) * 1000.0))
+            return mavlink2.MAVLink_global_position_int_message(
+                ms, int(round(lat * 1e7)), int(round(lon * 1e7)), alt_mm,
+                int(round(-float(x[2]) * 1000.0)), _i16(v[0] * 100), _i16(v[1] * 100),
+                _i16(v[2] * 100), heading_cdeg(x[5]))
+        if name == "SCALED_PRESSURE2":
+            p = pressure_pa(depth, self.cfg.density, self.cfg.gravity, self.cfg.atmosphere_pa)
+            sp = self.cfg.noise[4]
+            if sp:
+                p += float(self._rng.normal(0.0, sp))
+            return mavlink2.MAVLink_scaled_pressure2_message(
+                ms, p / 100.0, 0.0, int(round(self.cfg.water_temperature_c * 100)), 0)
+        if name == "VFR_HUD":
+            return mavlink2.MAVLink_vfr_hud_message(
+                float(math.hypot(v[0], v[1])), float(math.hypot(v[0], v[1])),
+                heading_cdeg(x[5]) // 100, self.sub.throttle_percent(),
+                self.cfg.origin.alt_m - float(x[2]), -float(v[2]))
+        return None
+
+    def _greet(self, peer: Peer) -> None:
+        """A new client gets a HEARTBEAT at once (lockstep may stand still for a while)."""
+        with self._lock:
+            base, custom, status = self.sub.heartbeat()
+            peer.send(mavlink2.MAVLink_heartbeat_message(12, 3, base, custom, status, 3))
+            peer.flush()
+
+    def _param_value(self, name: str) -> Any:
+        spec = self.params.specs[name]
+        wire = self.params.wire(name)
+        return mavlink2.MAVLink_param_value_message(
+            wire.encode(), float(self.params.get(name)), spec.mav_type, len(self.params),
+            self.params.index(name))
+
+    def _send_param_queues(self) -> None:
+        k = self.cfg.net.params_per_step
+        for p in self.server.peers():
+            for _ in range(min(k, len(p.param_queue))):
+                p.send(self._param_value(self.params.order[p.param_queue.popleft()]))
+
+    def _ack(self, peer: Peer, msg: Any, command: int, result: int) -> None:
+        peer.send(mavlink2.MAVLink_command_ack_message(
+            command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def _check_lockstep_acks(self) -> None:
+        if not self._lockstep_acks:
+            return
+        keep = []
+        for peer, sysid, compid, target in self._lockstep_acks:
+            if self.plant.steps >= target:
+                peer.send(mavlink2.MAVLink_command_ack_message(
+                    MAV_CMD_LOCKSTEP_ADVANCE, MAV_RESULT["ACCEPTED"], 100, 0, sysid, compid))
+            else:
+                keep.append((peer, sysid, compid, target))
+        self._lockstep_acks = keep
+
+    # -- incoming ----------------------------------------------------------------------------------
+    def _on_message(self, peer: Peer, msg: Any) -> None:
+        ts = getattr(msg, "target_system", None)
+        with self._lock:
+            if ts is not None and ts not in (0, self.sub.sysid):
+                return       # routed to another system (ArduPilot's MAVLink routing)
+            handler = self._handlers.get(msg.get_type())
+            if handler is None:
+                return
+            try:
+                handler(peer, msg)
+            except Exception as exc:   # a bad field must never take the emulator down
+                log.warning("%s: %s not handled: %s", peer.name, msg.get_type(), exc)
+
+    def _on_heartbeat(self, peer: Peer, msg: Any) -> None:
+        self.sub.gcs_heartbeat(msg.get_srcSystem(), self.time)
+
+    def _on_override(self, peer: Peer, msg: Any) -> None:
+        chans = [getattr(msg, f"chan{i}_raw", 0) for i in range(1, 19)]
+        self.sub.rc_override(msg.get_srcSystem(), chans, self.time)
+
+    def _on_manual_control(self, peer: Peer, msg: Any) -> None:
+        self.sub.manual_control(msg.get_srcSystem(), msg.target, msg.x, msg.y, msg.z, msg.r,
+                                self.time)
+
+    def _on_set_mode(self, peer: Peer, msg: Any) -> None:
+        if msg.base_mode & 1:
+            ok = self.sub.set_mode(int(msg.custom_mode), self.time)
+            result = MAV_RESULT["ACCEPTED"] if ok else MAV_RESULT["FAILED"]
+        else:
+            result = MAV_RESULT["DENIED"]
+        self._ack(peer, msg, _MSG_ID_SET_MODE, result)   # ArduPilot acks SET_MODE with command 11
+
+    def _on_command_long(self, peer: Peer, msg: Any) -> None:
+        p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+        result = self._command(peer, msg, int(msg.command), p)
+        if result is not None:
+            self._ack(peer, msg, int(msg.command), result)
+
+    def _on_command_int(self, peer: Peer, msg: Any) -> None:
+        p = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
+        result = self._command(peer, msg, int(msg.command), p)
+        if result is not None:
+            self._ack(peer, msg, int(msg.command), result)
+
+    def _command(self, peer: Peer, msg: Any, cmd: int, p: list[float]) -> int | None:
+        now = self.time
+        if cmd == _CMD["ARM_DISARM"]:
+            if p[0] == 1:
+                return self.sub.arm(now, force=int(p[1]) == _FORCE_MAGIC)
+            if p[0] == 0:
+                return self.sub.disarm(now, "GCS command")
+            return MAV_RESULT["UNSUPPORTED"]
+        if cmd == _CMD["DO_SET_MODE"]:
+            if int(p[0]) & 1:
+                ok = self.sub.set_mode(int(p[1]), now)
+                return MAV_RESULT["ACCEPTED"] if ok else MAV_RESULT["FAILED"]
+            return MAV_RESULT["DENIED"]
+        if cmd == _CMD["SET_MESSAGE_INTERVAL"]:
+            ok = peer.link.scheduler.set_interval_us(int(p[0]), float(p[1]), now)
+            return MAV_RESULT["ACCEPTED"] if ok else MAV_RESULT["FAILED"]
+        if cmd == _CMD["GET_MESSAGE_INTERVAL"]:
+            msg_id = int(p[0])
+            if msg_id not in peer.link.scheduler.defaults:
+                interval_us = 0
+            else:
+                iv = peer.link.scheduler.interval(msg_id)
+                interval_us = -1 if iv is None else int(round(iv * 1e6))
+            peer.send(mavlink2.MAVLink_message_interval_message(msg_id, interval_us))
+            return MAV_RESULT["ACCEPTED"]
+        if cmd in (_CMD["REQUEST_MESSAGE"], _CMD["REQUEST_AUTOPILOT_CAPABILITIES"]):
+            msg_id = _MSG_ID_AUTOPILOT_VERSION if cmd == _CMD["REQUEST_AUTOPILOT_CAPABILITIES"] \
+                else int(p[0])
+            if msg_id == _MSG_ID_AUTOPILOT_VERSION:
+                reply = self._autopilot_version()
+            elif msg_id in _MSG_NAMES:
+                reply = self._build(msg_id)
+            else:
+                return MAV_RESULT["UNSUPPORTED"]
+            self._ack(peer, msg, cmd, MAV_RESULT["ACCEPTED"])
+            if reply is not None:
+                peer.send(reply)
+            return None
+        if cmd == _CMD["DO_SET_SERVO"]:
+            return self.sub.do_set_servo(int(p[0]), int(p[1]))
+        if cmd == _CMD["PREFLIGHT_REBOOT_SHUTDOWN"]:
+            if int(p[0]) == 1:
+                self.sub.reboot(now)
+                return MAV_RESULT["ACCEPTED"]
+            return MAV_RESULT["UNSUPPORTED"]
+        if cmd == _CMD["DO_SEND_BANNER"]:
+            fw = self.profile.firmware
+            self.sub.texts.append((6, f"ArduSub V{fw[0]}.{fw[1]}.{fw[2]} (rov-sitl)"))
+            self.sub.texts.append((6, "Frame: VECTORED_6DOF"))
+            return MAV_RESULT["ACCEPTED"]
+        if cmd == MAV_CMD_LOCKSTEP_ADVANCE:
+            if not self.lockstep:
+                return MAV_RESULT["UNSUPPORTED"]
+            if not (math.isfinite(p[0]) and 0 <= p[0] <= 3600):
+                return MAV_RESULT["DENIED"]
+            target = max(self._target_steps, self.plant.steps + int(round(p[0] / self.dt)))
+            self._target_steps = target
+            self._lockstep_acks.append((peer, msg.get_srcSystem(), msg.get_srcComponent(), target))
+            self._check_lockstep_acks()
+            return None
+        return MAV_RESULT["UNSUPPORTED"]
+
+    def _autopilot_version(self) -> Any:
+        fw = self.profile.firmware
+        version = (fw[0] << 24) | (fw[1] << 16) | (fw[2] << 8) | 255   # FIRMWARE_VERSION_TYPE_OFFICIAL
+        caps = (1 << 13) | (1 << 8) | (1 << 12)   # MAVLINK2 | COMMAND_INT | PARAM_ENCODE_C_CAST
+        return mavlink2.MAVLink_autopilot_version_message(
+            caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0, [0] * 18)
+
+    def _on_param_request_list(self, peer: Peer, msg: Any) -> None:
+        peer.param_queue = deque(range(len(self.params)))
+
+    def _on_param_request_read(self, peer: Peer, msg: Any) -> None:
+        if msg.param_index >= 0:
+            if msg.param_index >= len(self.params):
+                return
+            name = self.params.order[msg.param_index]
+        else:
+            name = self.params.canonical(_param_name(msg.param_id))  # type: ignore[assignment]
+            if name is None:
+                return
+        peer.send(self._param_value(name))
+
+    def _on_param_set(self, peer: Peer, msg: Any) -> None:
+        wire = _param_name(msg.param_id)
+        if self._set_param(wire, msg.param_value) is None:
+            log.info("%s: PARAM_SET %s ignored (unknown or not finite)", peer.name, wire)
+
+    def _set_param(self, name: str, value: float) -> float | None:
+        c = self.params.canonical(name)
+        if c is None:
+            return None
+        stored = self.params.set(c, value)
+        if stored is None:
+            return None
+        log.info("param %s = %g", self.params.wire(c), stored)
+        if c.startswith("SR") and "_" in c and c[2:c.index("_")].isdigit():
+            self._apply_group_rate(int(c[2:c.index("_")]), c[c.index("_") + 1:])
+        self._broadcast(self._param_value(c))
+        return stored
+
+    def _on_request_data_stream(self, peer: Peer, msg: Any) -> None:
+        if msg.start_stop == 1:
+            rate = int(msg.req_message_rate)
+        elif msg.start_stop == 0:
+            rate = 0
+        else:
+            return
+        ids = {v: k for k, v in STREAM_GROUPS.items()}
+        groups = list(STREAM_GROUPS) if msg.req_stream_id == 0 else \
+            ([ids[msg.req_stream_id]] if msg.req_stream_id in ids else [])
+        for g in groups:
+            self.params.set(f"SR{peer.link.index}_{g}", rate)
+            self._apply_group_rate(peer.link.index, g)
+
+
+def _i16(v: float) -> int:
+    return int(max(-32768, min(32767, round(float(v)))))
+
+
+def _param_name(raw: Any) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", errors="replace")
+    return str(raw).split("\x00", 1)[0].strip()

@@ -1,0 +1,85 @@
+# Controller presets: NMPC (eqs. 14-18, companion/nmpc.py) and L1 augmentation (eqs. 22-31,
+# companion/l1.py), composed by companion/control.py. Select with `rov-bench paper --preset`.
+#
+# control_dt   the control tick, s: L1 law, predictor and tau = sat(tau_b + tau_L1) run every tick.
+#              0.005 s because the piecewise-constant law settles at exp(A_s Ts) sigma: at
+#              Ts = 0.005 that is 97.5 % of a force and 95 % of a torque (at 0.05 s only 78 %).
+# nmpc.dt      the shooting interval, s; a whole multiple of control_dt. The NMPC is solved once
+#              per interval and tau_b held over it, exactly the zero-order hold the OCP assumes.
+# nmpc.substeps  RK4 steps per shooting interval (integration step dt / substeps).
+# Q1           pose-error weight, diagonal, on [x y z phi theta psi] (m, rad).
+# Q2, Rd       input and increment weights, diagonal. input_weight_units: normalised -> the
+#              weight is on tau / tau_max, i.e. R = Q2 / tau_max^2 on N and N m; newton -> on N.
+# input_cost   absolute: |tau|^2 (the paper); feedforward: |tau - tau_ff|^2 with tau_ff the
+#              model's inverse dynamics along the reference.
+# terminal     riccati: Q3 = P of the discrete algebraic Riccati equation of the RK4
+#              linearisation at hover (scipy.linalg.solve_discrete_are) with Q = blkdiag(Q1, 0)
+#              and R; P is also the Lyapunov solution of the LQR closed loop. none: no Q3.
+# tau_max      |tau_i| <= tau_max, eqs. (35)-(36).
+# state_bounds optional [lo, hi] per state by name (x y z phi theta psi u v w p q r), on every
+#              node but the first.
+# delta_tau    the increment form: Rd on tau_k - tau_{k-1}; dtau_max optionally bounds it.
+# solver       ipopt: full convergence (the reference). max_iter, tol, max_cpu_time per solve;
+#              a solve that does not converge is reported not ok and not applied.
+# l1.A_s       diagonal of the Hurwitz predictor matrix; l1.omega_co: low-pass bandwidth, rad/s.
+
+paper:
+  # The published setting: N = 5, Q1 = Q2 = 20 I (eqs. 37-38), |tau| <= 50.
+  # Sampling period (not given in the paper): dt = 0.2 s, a 1 s look-ahead. With N = 5 fixed
+  # the look-ahead is N dt; at 0.05 s (0.25 s) and 0.1 s the prototype barely tracked, and the
+  # paper's figures show close tracking, so its period was long. On this OCP (with the Riccati
+  # terminal weight) the undisturbed sine over 60 s gave a mean error of 0.26 m at 0.1 s,
+  # 0.17 m at 0.2 s and 0.08 m at 0.5 s; 0.2 s is the shortest period with close tracking whose
+  # 5 Hz re-planning still reacts within the 0.63 s period of the fastest wave component.
+  # Q2 units: on tau / tau_max (R = 20 / 50^2 I), see paper-notes: on raw newtons the vehicle
+  # barely moves.
+  control_dt: 0.005
+  nmpc:
+    solver: ipopt
+    N: 5
+    dt: 0.2
+    substeps: 4            # RK4 at 0.05 s inside each interval: at 0.2 s the angular rates
+                           # (inertia 0.28 kg m^2) make RK4 inaccurate and IPOPT diverge
+    Q1: [20, 20, 20, 20, 20, 20]
+    Q2: [20, 20, 20, 20, 20, 20]
+    input_weight_units: normalised
+    input_cost: absolute
+    terminal: riccati
+    tau_max: [50, 50, 50, 50, 50, 50]
+    delta_tau: false
+    state_bounds:          # roll and pitch within +-80 deg keep T_zyx (eq. 5) away from its singularity
+      phi: [-1.4, 1.4]
+      theta: [-1.4, 1.4]
+    max_iter: 100
+    tol: 1.0e-6
+    max_cpu_time: 2.0
+  l1:
+    A_s: [-5, -5, -5, -10, -10, -10]
+    omega_co: [2, 2, 2, 2, 2, 2]
+
+tracking:
+  # Beyond the paper: the input cost on tau - tau_ff (tau_ff = inverse dynamics of the
+  # controller's model along the reference), so that the wrench needed to follow the
+  # reference is not penalised and the NMPC does not lag. N = 20, dt = 0.05 s (a 1 s look-ahead).
+  control_dt: 0.005
+  nmpc:
+    solver: ipopt
+    N: 20
+    dt: 0.05
+    substeps: 1
+    Q1: [20, 20, 20, 20, 20, 20]
+    Q2: [20, 20, 20, 20, 20, 20]
+    input_weight_units: normalised
+    input_cost: feedforward
+    terminal: riccati
+    tau_max: [50, 50, 50, 50, 50, 50]
+    delta_tau: false
+    state_bounds:
+      phi: [-1.4, 1.4]
+      theta: [-1.4, 1.4]
+    max_iter: 100
+    tol: 1.0e-6
+    max_cpu_time: 2.0
+  l1:
+    A_s: [-5, -5, -5, -10, -10, -10]
+    omega_co: [2, 2, 2, 2, 2, 2]

@@ -10,11 +10,16 @@ voltage ``lower_i <= f_i <= upper_i`` (failed thrusters pinned to 0)::
 
     minimise ||B f - tau||^2  subject to the bounds
 
-which gives ``B f = tau`` exactly whenever that is feasible. The fast path is the precomputed
-pseudo-inverse (the minimum-norm exact solution); only when it violates a bound does a
-bounded-variable least-squares active-set solve (Stark & Parker 1995) run, on each independent
-block of B separately (for the Heavy: horizontals 1-4 carry X, Y, N; verticals 5-8 carry Z, K, M,
-as ArduSub's two mixer groups), with the pseudo-inverse of every free-column subset precomputed.
+which gives ``B f = tau`` exactly whenever that is feasible. Three paths, cheapest first:
+
+1. the precomputed pseudo-inverse, the minimum-norm exact solution, if it is within bounds;
+2. B splits into independent blocks (for the Heavy: horizontals 1-4 carry X, Y, N, verticals 5-8
+   carry Z, K, M, like ArduSub's two mixer groups), each with a one-dimensional null space ``n``:
+   the exact solutions are ``f + z n`` and the bounds cut an interval of ``z`` out of that line;
+   the ``z`` nearest 0 is the minimum-norm exact solution within bounds. This uses the T200's
+   larger forward thrust (e.g. surge up to sqrt(2) (F + R) instead of 2 sqrt(2) R);
+3. a block whose interval is empty is infeasible: bounded-variable least squares, active set
+   (Stark & Parker 1995), warm-started from the previous call's active set.
 
 :func:`pwm_to_wrench` is the forward map the plant uses: PWM -> T200 curve -> MOT_n_DIRECTION ->
 B f.
@@ -98,7 +103,8 @@ class BoundedLeastSquares:
 
     Bounded-variable least squares, active-set (Stark & Parker 1995, "Bounded-variable least
     squares: an algorithm and applications", Comput. Stat. 10:129-141), started from the clipped
-    minimum-norm solution. Each step solves the least-squares problem over the free variables with
+    minimum-norm solution with the active set of the previous bounded solve (a control loop asks
+    for similar wrenches; the optimum does not depend on the start). Each step solves the least-squares problem over the free variables with
     a precomputed pseudo-inverse (one per free subset, for k <= 12), so a solve is a handful of
     small matrix-vector products. A wide, rank-deficient A (more thrusters than wrench rows) makes
     the free subproblems non-unique, which can stall an active-set method; the active-set steps
@@ -106,7 +112,8 @@ class BoundedLeastSquares:
     subproblems; among equally good solutions the smaller thrusts; the residual moves by ~1e-10).
     """
 
-    def __init__(self, A: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    def __init__(self, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, *,
+                 warm_start: bool = True) -> None:
         A = np.asarray(A, dtype=float)
         lo = np.asarray(lo, dtype=float).ravel()
         hi = np.asarray(hi, dtype=float).ravel()
@@ -128,13 +135,16 @@ class BoundedLeastSquares:
             self._table = self._regularised_pinv(sel)
         # A one-dimensional null space (4 thrusters for 3 wrench rows, as each group of the Heavy):
         # the exact solutions are x0 + z n, and the bounds cut an interval of z out of that line.
+        self.null_vector: np.ndarray | None = None   #: unit basis of a 1-D null space, if so
         self._inv_null: np.ndarray | None = None
         _, sv, vt = np.linalg.svd(A)
         rank = int(np.sum(sv > 1e-10 * max(1.0, float(sv[0]) if sv.size else 1.0)))
         if k - rank == 1 and np.all(np.abs(vt[-1]) > 1e-9):
-            self._null = vt[-1].copy()
-            self._inv_null = 1.0 / self._null
+            self.null_vector = vt[-1].copy()
+            self._inv_null = 1.0 / self.null_vector
         self.last_iterations = 0
+        self.warm_start = warm_start
+        self._warm: tuple[np.ndarray, np.ndarray] | None = None
 
     def _regularised_pinv(self, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For free-column selections ``sel`` (s, k): pinv([A_free; sqrt(mu) I_free]) split into
@@ -171,14 +181,21 @@ class BoundedLeastSquares:
             z_lo, z_hi = np.minimum(a, c).max(), np.maximum(a, c).min()
             if z_lo <= z_hi:
                 z = min(max(0.0, z_lo), z_hi)
-                return np.clip(x + z * self._null, self.lo, self.hi)
+                return np.clip(x + z * self.null_vector, self.lo, self.hi)
         return self._bvls(b, x)
+
+    def bounded(self, b: np.ndarray, x_unconstrained: np.ndarray) -> np.ndarray:
+        """The active-set solve alone, from the unconstrained solution ``x_unconstrained``."""
+        return self._bvls(b, x_unconstrained)
 
     def _bvls(self, b: np.ndarray, x_unconstrained: np.ndarray) -> np.ndarray:
         A, lo, hi, eps = self.A, self.lo, self.hi, self._eps
         x = np.minimum(np.maximum(x_unconstrained, lo), hi)
-        free = (x > lo + eps) & (x < hi - eps)
-        upper = ~free & (x >= hi - eps)            # bound variables: at hi if upper, else at lo
+        if self._warm is not None:                 # start from the last solution's active set
+            free, upper = self._warm
+        else:
+            free = (x > lo + eps) & (x < hi - eps)
+            upper = ~free & (x >= hi - eps)        # bound variables: at hi if upper, else at lo
         x = np.where(free, x, np.where(upper, hi, lo))
         gtol = 1e-11 * self._scale * (1.0 + float(np.abs(b).max()))
         tried = np.zeros(self.k, dtype=bool)   # freed, but the step bound it again at once
@@ -223,6 +240,8 @@ class BoundedLeastSquares:
             upper = upper.copy()
             upper[j] = False
             tried[j] = True
+        if self.warm_start:
+            self._warm = (free, upper)
         self.last_iterations = iterations
         x = np.minimum(np.maximum(x, lo), hi)
         if not np.isfinite(x).all():   # cannot happen with finite b; never hand out NaN
@@ -234,12 +253,17 @@ class BoundedLeastSquares:
 class Allocator:
     """Inverse allocation wrench -> thrusts -> PWM for one :class:`ThrusterConfig`.
 
+    Stateful only through the warm start of the bounded solve (results do not depend on it).
+    ``B``, ``lower`` and ``upper`` (per-thruster bounds, N) are public for a controller that
+    works on the thrusts directly (tau = B u with lower <= u <= upper).
+
     Per-thruster bounds come from the T200 curve at ``cfg.voltage``: a motor with
     MOT_n_DIRECTION = +1 gives ``[-max_reverse, +max_forward]`` along its direction, one with -1
     the mirror ``[-max_forward, +max_reverse]``; failed thrusters ``[0, 0]``.
     """
 
-    def __init__(self, cfg: ThrusterConfig, curve: T200Curve | None = None) -> None:
+    def __init__(self, cfg: ThrusterConfig, curve: T200Curve | None = None, *,
+                 warm_start: bool = True) -> None:
         self.cfg = cfg
         self.curve = curve if curve is not None else cfg.curve
         self.B = cfg.matrix
@@ -254,8 +278,22 @@ class Allocator:
         self._P = np.linalg.pinv(self.B * self._active, rcond=1e-10)
         self._blocks = []
         for rows, cols in _blocks(self.B, np.flatnonzero(self._active)):
-            solver = BoundedLeastSquares(self.B[np.ix_(rows, cols)], self.lower[cols], self.upper[cols])
+            solver = BoundedLeastSquares(self.B[np.ix_(rows, cols)], self.lower[cols],
+                                         self.upper[cols], warm_start=warm_start)
             self._blocks.append((rows, cols, solver))
+        # Second path, vectorised over the blocks: when every block has a one-dimensional null
+        # space n_b, the exact solutions are f + sum_b z_b n_b, and each z_b has an interval.
+        self._null_path = bool(self._blocks) and all(
+            s.null_vector is not None for _, _, s in self._blocks)
+        if self._null_path:
+            self._order = np.concatenate([cols for _, cols, _ in self._blocks])
+            sizes = [cols.size for _, cols, _ in self._blocks]
+            self._starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)
+            null_o = np.concatenate([s.null_vector for _, _, s in self._blocks])
+            self._inv_null_o = 1.0 / null_o
+            self._lo_o, self._hi_o = self.lower[self._order], self.upper[self._order]
+            self._block_of_o = np.repeat(np.arange(len(sizes)), sizes)
+            self._null_o = null_o
         # thrust -> PWM with MOT_n_DIRECTION (and failed -> neutral) folded into one interpolation
         self._cmd_sign = self._dirs * self._active
         self._inv_t, self._inv_p = self.curve.inverse_knots()
@@ -284,10 +322,25 @@ class Allocator:
             self.last_bounded = False
             return f
         self.last_bounded = True
-        f = np.zeros(self.n)
-        for rows, cols, solver in self._blocks:
-            f[cols] = solver.solve(w[rows])
-        return f
+        if not self._null_path:
+            out = np.zeros(self.n)
+            for rows, cols, solver in self._blocks:
+                out[cols] = solver.solve(w[rows])
+            return out
+        fo = f[self._order]
+        a = (self._lo_o - fo) * self._inv_null_o
+        c = (self._hi_o - fo) * self._inv_null_o
+        z_lo = np.maximum.reduceat(np.minimum(a, c), self._starts)
+        z_hi = np.minimum.reduceat(np.maximum(a, c), self._starts)
+        # where the interval is not empty: exact, with the smallest thrusts (f is min-norm)
+        z = np.minimum(np.maximum(0.0, z_lo), z_hi)
+        out = np.zeros(self.n)
+        out[self._order] = fo + z[self._block_of_o] * self._null_o
+        out = np.minimum(np.maximum(out, self.lower), self.upper)
+        for b in np.flatnonzero(z_lo > z_hi):   # infeasible blocks: bounded least squares
+            rows, cols, solver = self._blocks[b]
+            out[cols] = solver.bounded(w[rows], f[cols])
+        return out
 
     # -- thrusts -> PWM ---------------------------------------------------------------------------
     def pwm(self, thrusts: Any) -> np.ndarray:

@@ -264,3 +264,16 @@ def test_property_feasible_is_exact(cfg, u, failed):
     f = a.thrusts(w)
     assert_in_bounds(a, f)
     assert np.allclose(a.B @ f, w, rtol=0, atol=1e-6)
+
+
+def test_warm_start_does_not_change_results(cfg):
+    warm, cold, walk = Allocator(cfg), Allocator(cfg, warm_start=False), []
+    w = np.zeros(6)
+    limits = warm.wrench_limits()
+    for _ in range(300):                       # a slowly varying, mostly saturated command
+        w = np.clip(w + RNG.normal(0, 0.05, 6) * limits, -1.5 * limits, 1.5 * limits)
+        walk.append(w.copy())
+    for w in walk:
+        f_warm = warm.thrusts(w)
+        f_cold = cold.thrusts(w)
+        assert np.allclose(f_warm, f_cold, rtol=0, atol=1e-6)

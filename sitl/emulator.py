@@ -772,14 +772,14 @@ class Emulator:
                 return
             name = self.params.order[msg.param_index]
         else:
-            name = self.params.canonical(_param_name(msg.param_id))  # type: ignore[assignment]
+            name = self.params.from_wire(_param_name(msg.param_id))  # type: ignore[assignment]
             if name is None:
                 return
         peer.send(self._param_value(name))
 
     def _on_param_set(self, peer: Peer, msg: Any) -> None:
         wire = _param_name(msg.param_id)
-        if self._set_param(wire, msg.param_value) is None:
+        if self.params.from_wire(wire) is None or self._set_param(wire, msg.param_value) is None:
             log.info("%s: PARAM_SET %s ignored (unknown or not finite)", peer.name, wire)
 
     def _set_param(self, name: str, value: float) -> float | None:

@@ -239,6 +239,10 @@ class ParamStore:
             return self._by_wire[name]
         return name if name in self.specs else None
 
+    def from_wire(self, wire: str) -> str | None:
+        """Canonical name of a parameter as named on the wire in this profile, or None."""
+        return self._by_wire.get(wire)
+
     def wire(self, canonical: str) -> str:
         return self.profile.wire_name(canonical)
 

@@ -19,7 +19,8 @@ which gives ``B f = tau`` exactly whenever that is feasible. Three paths, cheape
    the ``z`` nearest 0 is the minimum-norm exact solution within bounds. This uses the T200's
    larger forward thrust (e.g. surge up to sqrt(2) (F + R) instead of 2 sqrt(2) R);
 3. a block whose interval is empty is infeasible: bounded-variable least squares, active set
-   (Stark & Parker 1995), warm-started from the previous call's active set.
+   (Stark & Parker 1995), warm-started from the previous call's active set, in plain Python
+   (for blocks of four thrusters faster than numpy's per-call overhead).
 
 :func:`pwm_to_wrench` is the forward map the plant uses: PWM -> T200 curve -> MOT_n_DIRECTION ->
 B f.
@@ -103,10 +104,11 @@ class BoundedLeastSquares:
 
     Bounded-variable least squares, active-set (Stark & Parker 1995, "Bounded-variable least
     squares: an algorithm and applications", Comput. Stat. 10:129-141), started from the clipped
-    minimum-norm solution with the active set of the previous bounded solve (a control loop asks
-    for similar wrenches; the optimum does not depend on the start). Each step solves the least-squares problem over the free variables with
-    a precomputed pseudo-inverse (one per free subset, for k <= 12), so a solve is a handful of
-    small matrix-vector products. A wide, rank-deficient A (more thrusters than wrench rows) makes
+    minimum-norm solution, with the variables that ended the previous bounded solve on a bound
+    bound as well (``warm_start``: a control loop in saturation asks for similar wrenches; the
+    optimum does not depend on the start, only the number of iterations does). Each step solves the least-squares problem over the free variables with
+    a precomputed pseudo-inverse (one per free subset; for k <= 12 all computed up front, else on
+    first use), so a solve is a handful of small matrix-vector products. A wide, rank-deficient A (more thrusters than wrench rows) makes
     the free subproblems non-unique, which can stall an active-set method; the active-set steps
     therefore minimise ``||A x - b||^2 + mu ||x||^2`` with ``mu = 1e-14 ||A||^2`` (unique
     subproblems; among equally good solutions the smaller thrusts; the residual moves by ~1e-10).
@@ -128,7 +130,6 @@ class BoundedLeastSquares:
         self._P_all = np.linalg.pinv(A, rcond=1e-10)        # fast path: exact minimum norm
         self._sqrt_mu = 1e-7 * (float(np.linalg.norm(A, 2)) if A.size else 1.0)
         self._table: tuple[np.ndarray, np.ndarray] | None = None
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         if k <= _TABLE_MAX_COLS:
             masks = np.arange(1 << k)
             sel = ((masks[:, None] >> np.arange(k)) & 1).astype(float)
@@ -144,7 +145,10 @@ class BoundedLeastSquares:
             self._inv_null = 1.0 / self.null_vector
         self.last_iterations = 0
         self.warm_start = warm_start
-        self._warm: tuple[np.ndarray, np.ndarray] | None = None
+        self._warm: tuple[list[bool], list[bool]] | None = None
+        self._A, self._At = A.tolist(), A.T.tolist()
+        self._lo, self._hi = lo.tolist(), hi.tolist()
+        self._lists: dict[int, tuple[list[list[float]], list[list[float]]]] = {}
 
     def _regularised_pinv(self, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For free-column selections ``sel`` (s, k): pinv([A_free; sqrt(mu) I_free]) split into
@@ -155,17 +159,17 @@ class BoundedLeastSquares:
         return (np.ascontiguousarray(P[:, :, :self.m]),
                 np.ascontiguousarray(-self._sqrt_mu * P[:, :, self.m:]))
 
-    def _step(self, free: np.ndarray, b: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """The change of x that solves the regularised subproblem over the free variables."""
-        mask = int(self._weights @ free)
-        if self._table is not None:
-            Pb, Px = self._table[0][mask], self._table[1][mask]
-        else:
-            if mask not in self._cache:
-                Pb, Px = self._regularised_pinv(free[None, :].astype(float))
-                self._cache[mask] = (Pb[0], Px[0])
-            Pb, Px = self._cache[mask]
-        return Pb @ (b - self.A @ x) + Px @ x
+    def _tables(self, mask: int) -> tuple[list[list[float]], list[list[float]]]:
+        """The regularised pseudo-inverse of free subset ``mask`` as lists (the solve is scalar)."""
+        cached = self._lists.get(mask)
+        if cached is None:
+            if self._table is not None:
+                Pb, Px = self._table[0][mask], self._table[1][mask]
+            else:
+                free = ((mask >> np.arange(self.k)) & 1).astype(float)
+                Pb, Px = (a[0] for a in self._regularised_pinv(free[None, :]))
+            cached = self._lists[mask] = (Pb.tolist(), Px.tolist())
+        return cached
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """The bounded least-squares solution for right-hand side ``b`` (never NaN, within bounds)."""
@@ -188,66 +192,81 @@ class BoundedLeastSquares:
         """The active-set solve alone, from the unconstrained solution ``x_unconstrained``."""
         return self._bvls(b, x_unconstrained)
 
-    def _bvls(self, b: np.ndarray, x_unconstrained: np.ndarray) -> np.ndarray:
-        A, lo, hi, eps = self.A, self.lo, self.hi, self._eps
-        x = np.minimum(np.maximum(x_unconstrained, lo), hi)
-        if self._warm is not None:                 # start from the last solution's active set
-            free, upper = self._warm
-        else:
-            free = (x > lo + eps) & (x < hi - eps)
-            upper = ~free & (x >= hi - eps)        # bound variables: at hi if upper, else at lo
-        x = np.where(free, x, np.where(upper, hi, lo))
-        gtol = 1e-11 * self._scale * (1.0 + float(np.abs(b).max()))
-        tried = np.zeros(self.k, dtype=bool)   # freed, but the step bound it again at once
+    def _bvls(self, b_arr: np.ndarray, x_unconstrained: np.ndarray) -> np.ndarray:
+        # Plain Python on lists: for k = 4 thrusters this is about twice as fast as numpy calls.
+        A, At, lo, hi, eps, k = self._A, self._At, self._lo, self._hi, self._eps, self.k
+        idx = range(k)
+        b = b_arr.tolist()
+        x = [min(max(v, l), h) for v, l, h in zip(x_unconstrained.tolist(), lo, hi)]
+        free = [l + eps < v < h - eps for v, l, h in zip(x, lo, hi)]
+        upper = [not f and v >= h - eps for f, v, h in zip(free, x, hi)]
+        if self._warm is not None:
+            # also bind what the previous solution had bound (on the same side)
+            for i, (wf, wu) in enumerate(zip(*self._warm)):
+                if free[i] and not wf:
+                    free[i], upper[i] = False, wu
+        # bound variables sit exactly on their bound: at hi if upper, else at lo
+        x = [v if f else (h if u else l) for v, f, u, l, h in zip(x, free, upper, lo, hi)]
+        gtol = 1e-11 * self._scale * (1.0 + max(abs(v) for v in b))
+        mu = self._sqrt_mu ** 2
+        tried = [False] * k                        # freed, but the step bound it again at once
         iterations = 0
-        for _ in range(3 * self.k + 5):
-            # Inner loop: least squares over the free variables, stepping back into the box.
+        for _ in range(3 * k + 5):
+            # Inner loop: regularised least squares over the free variables, stepping back into
+            # the box when the solution leaves it (the blocking variable becomes bound).
             x_before = x
-            for _ in range(self.k + 1):
-                if not free.any():
+            for _ in range(k + 1):
+                mask = sum(1 << i for i in idx if free[i])
+                if not mask:
                     break
                 iterations += 1
-                d = self._step(free, b, x) * free
-                z = x + d
-                below = free & (z < lo - eps)
-                above = free & (z > hi + eps)
-                out = below | above
-                if not out.any():
-                    x = np.minimum(np.maximum(z, lo), hi)
+                Pb, Px = self._tables(mask)
+                r = [bi - sum(a * v for a, v in zip(row, x)) for bi, row in zip(b, A)]
+                d = [sum(p * ri for p, ri in zip(pb, r)) + sum(p * v for p, v in zip(px, x))
+                     if free[i] else 0.0 for i, pb, px in zip(idx, Pb, Px)]
+                alpha, j, j_upper = 1.0, -1, False
+                for i in idx:
+                    if free[i]:
+                        zi = x[i] + d[i]
+                        if zi < lo[i] - eps and (lo[i] - x[i]) / d[i] < alpha:
+                            alpha, j, j_upper = (lo[i] - x[i]) / d[i], i, False
+                        elif zi > hi[i] + eps and (hi[i] - x[i]) / d[i] < alpha:
+                            alpha, j, j_upper = (hi[i] - x[i]) / d[i], i, True
+                if j < 0:
+                    x = [min(max(v + di, l), h) for v, di, l, h in zip(x, d, lo, hi)]
                     break
-                # largest step towards z that stays in the box; the blocking variable gets bound
-                target = np.where(below, lo, hi)
-                alpha = np.where(out, (target - x) / np.where(out, d, 1.0), np.inf)
-                j = int(np.argmin(alpha))
-                x = x + min(max(float(alpha[j]), 0.0), 1.0) * d
-                hit_lo = free & (x <= lo + eps)
-                hit_hi = free & (x >= hi - eps)
-                hit_lo[j] |= bool(below[j])
-                hit_hi[j] |= bool(above[j])
-                x = np.where(hit_lo, lo, np.where(hit_hi, hi, x))
-                free = free & ~(hit_lo | hit_hi)
-                upper = upper | hit_hi
-            # KKT: a bound variable is optimal when the negative gradient pushes it outwards.
-            if np.abs(x - x_before).max() > eps:
-                tried[:] = False
-            g = A.T @ (b - A @ x) - self._sqrt_mu ** 2 * x
-            score = np.where(free | tried, 0.0, np.where(upper, -g, g))
-            j = int(np.argmax(score))
-            if score[j] <= gtol:
+                alpha = max(alpha, 0.0)
+                x = [v + alpha * di for v, di in zip(x, d)]
+                free, upper = list(free), list(upper)
+                x[j], free[j], upper[j] = (hi[j] if j_upper else lo[j]), False, j_upper
+                for i in idx:
+                    if free[i] and x[i] <= lo[i] + eps:
+                        x[i], free[i], upper[i] = lo[i], False, False
+                    elif free[i] and x[i] >= hi[i] - eps:
+                        x[i], free[i], upper[i] = hi[i], False, True
+            # KKT: a bound variable is optimal when the negative gradient pushes it outwards;
+            # otherwise free the one that most wants in.
+            if max(abs(u - v) for u, v in zip(x, x_before)) > eps:
+                tried = [False] * k
+            r = [bi - sum(a * v for a, v in zip(row, x)) for bi, row in zip(b, A)]
+            best, j = gtol, -1
+            for i in idx:
+                if not (free[i] or tried[i]):
+                    g = sum(a * ri for a, ri in zip(At[i], r)) - mu * x[i]
+                    if (-g if upper[i] else g) > best:
+                        best, j = (-g if upper[i] else g), i
+            if j < 0:
                 break
-            free = free.copy()
-            free[j] = True
-            upper = upper.copy()
-            upper[j] = False
-            tried[j] = True
+            free, upper, tried = list(free), list(upper), list(tried)
+            free[j], upper[j], tried[j] = True, False, True
         if self.warm_start:
             self._warm = (free, upper)
         self.last_iterations = iterations
-        x = np.minimum(np.maximum(x, lo), hi)
-        if not np.isfinite(x).all():   # cannot happen with finite b; never hand out NaN
+        out = np.minimum(np.maximum(np.array(x), self.lo), self.hi)
+        if not np.isfinite(out).all():   # cannot happen with finite b; never hand out NaN
             log.warning("bounded allocation produced non-finite thrusts; using the clipped solution")
-            x = np.minimum(np.maximum(np.nan_to_num(x_unconstrained), lo), hi)
-        return x
+            out = np.minimum(np.maximum(np.nan_to_num(x_unconstrained), self.lo), self.hi)
+        return out
 
 
 class Allocator:

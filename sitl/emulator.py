@@ -314,6 +314,7 @@ class Emulator:
             "PARAM_REQUEST_LIST": self._on_param_request_list,
             "PARAM_REQUEST_READ": self._on_param_request_read, "PARAM_SET": self._on_param_set,
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
+            "MISSION_REQUEST_LIST": self._on_mission_request_list, "TIMESYNC": self._on_timesync,
         }
 
     # -- stream rates ------------------------------------------------------------------------------
@@ -808,6 +809,17 @@ class Emulator:
         for g in groups:
             self.params.set(f"SR{peer.link.index}_{g}", rate)
             self._apply_group_rate(peer.link.index, g)
+
+
+    def _on_mission_request_list(self, peer: Peer, msg: Any) -> None:
+        """No missions are emulated: an empty list, so that a GCS stops asking."""
+        peer.send(mavlink2.MAVLink_mission_count_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0)))
+
+    def _on_timesync(self, peer: Peer, msg: Any) -> None:
+        """Answer a TIMESYNC request (tc1 = 0) with the simulated clock in ns, as ArduPilot."""
+        if msg.tc1 == 0:
+            peer.send(mavlink2.MAVLink_timesync_message(int(self.time * 1e9), msg.ts1))
 
 
 def _i16(v: float) -> int:

@@ -253,12 +253,10 @@ class Link:
 
     @property
     def url(self) -> str:
-        if self.bound is None:
+        """The endpoint as pymavlink would name it, with the bound port once open."""
+        if self.bound is None or self.endpoint.kind == "udpout":
             return self.endpoint.url
-        kind = "udp" if self.endpoint.kind == "udpout" else self.endpoint.kind
-        if self.endpoint.kind == "udpout":
-            return f"udp:{self.endpoint.host}:{self.endpoint.port}"
-        return f"{kind}:{self.bound[0]}:{self.bound[1]}"
+        return f"{self.endpoint.kind}:{self.bound[0]}:{self.bound[1]}"
 
     def send(self, msg: Any) -> None:
         for p in self.peers:

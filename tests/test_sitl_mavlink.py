@@ -368,3 +368,16 @@ def test_a_flooding_client_does_not_stall_the_physics(emu, gcs):
         flood.close()
         th.join(5.0)
     assert emu.running and emu.error is None
+
+
+def test_gcs_housekeeping_requests(emu, gcs):
+    """What QGroundControl / MAVProxy ask at connect: version, mission list, time sync."""
+    ack = gcs.command(512, 148)                                   # REQUEST_MESSAGE AUTOPILOT_VERSION
+    assert ack.result == 0
+    ver = gcs.wait("AUTOPILOT_VERSION")
+    assert ver.flight_sw_version >> 16 == 0x0405 and ver.capabilities & (1 << 13)   # MAVLink 2
+    gcs.mav.mission_request_list_send(1, 1)
+    assert gcs.wait("MISSION_COUNT").count == 0
+    gcs.mav.timesync_send(0, 12345)
+    assert gcs.wait("TIMESYNC").ts1 == 12345
+    assert gcs.command(512, 30).result == 0 and gcs.wait("ATTITUDE")   # one-off telemetry

@@ -737,7 +737,10 @@ class Emulator:
             return self.sub.do_set_servo(int(p[0]), int(p[1]))
         if cmd == _CMD["PREFLIGHT_REBOOT_SHUTDOWN"]:
             if int(p[0]) == 1:
-                self.sub.reboot(now)
+                self.sub.reboot(now)        # SYSID_THISMAV and the pilot gain apply at boot
+                self.server.srcsys = self.sub.sysid
+                for peer_ in self.server.peers():
+                    peer_.tx.srcSystem = self.sub.sysid
                 return MAV_RESULT["ACCEPTED"]
             return MAV_RESULT["UNSUPPORTED"]
         if cmd == _CMD["DO_SEND_BANNER"]:

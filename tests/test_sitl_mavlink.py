@@ -381,3 +381,12 @@ def test_gcs_housekeeping_requests(emu, gcs):
     gcs.mav.timesync_send(0, 12345)
     assert gcs.wait("TIMESYNC").ts1 == 12345
     assert gcs.command(512, 30).result == 0 and gcs.wait("ATTITUDE")   # one-off telemetry
+
+
+def test_sysid_change_applies_at_reboot(emu, gcs):
+    assert gcs.set_param("SYSID_THISMAV", 7) == 7
+    assert gcs.wait_lockstep(emu, "HEARTBEAT").get_srcSystem() == 1     # not before a reboot
+    assert gcs.command(246, 1).result == 0                              # reboot
+    hb = gcs.wait_lockstep(emu, "HEARTBEAT", lambda m: m.get_srcSystem() == 7)
+    assert hb.custom_mode == 19 and hb.base_mode == 81
+    assert gcs.command(400, 1, target=7).result == 0                    # now addressed as 7

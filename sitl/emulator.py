@@ -36,13 +36,12 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from companion.allocation import pwm_to_wrench
-from companion.config import ConfigError, Section, read_yaml
+from companion.config import ConfigError, read_yaml
 from companion.model import load_vehicle
 from companion.thrusters import ThrusterConfig, load_thrusters
 from sitl.ardusub import (MAV_RESULT, MODES, N_RC, ArduSub, RcInputConfig, StandinGains)
@@ -51,7 +50,7 @@ from sitl.params import ParamStore, load_profile
 from sitl.plant import Plant
 from sitl.sensors import (Origin, depth_m, earth_velocity, heading_cdeg, lat_lon, pressure_pa,
                           wrap_pi)
-from sitl.server import (Endpoint, NetConfig, Peer, RealTimePacer, Server, StreamScheduler,
+from sitl.server import (NetConfig, Peer, RealTimePacer, Server, StreamScheduler,
                          mavlink2, parse_endpoint)
 
 __all__ = ["SitlConfig", "load_sitl_config", "Emulator", "Snapshot", "MSG_IDS",

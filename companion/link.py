@@ -207,8 +207,12 @@ class Link:
     # -- blocking helpers (PREFLIGHT only, never in ACTIVE) --------------------------------
     def wait(self, predicate: Callable[[], bool], timeout: float,
              on_message: Callable[[Any], None] | None = None) -> bool:
-        """Poll (and heartbeat) until ``predicate()`` or ``timeout`` seconds; True if it held."""
-        deadline = self.clock() + timeout
+        """Poll (and heartbeat) until ``predicate()`` or ``timeout`` wall-clock seconds.
+
+        The deadline is on the monotonic wall clock, not the injected one: a lockstep clock that
+        stands still must not make a wait endless.
+        """
+        deadline = time.monotonic() + timeout
         while True:
             for msg in self.poll():
                 if on_message is not None:
@@ -216,7 +220,7 @@ class Link:
             self.heartbeat_if_due()
             if predicate():
                 return True
-            if self.clock() >= deadline or self.conn is None:
+            if time.monotonic() >= deadline or self.conn is None:
                 return False
             time.sleep(0.002)  # pacing of a real-time poll loop, not test synchronisation
 

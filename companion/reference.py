@@ -111,6 +111,11 @@ class Waypoints(Reference):
         return np.concatenate([[0.0], np.cumsum(legs / self.speeds)])
 
     @property
+    def eta0(self) -> np.ndarray:
+        """The start pose: the first waypoint, level."""
+        return np.concatenate([self.points[0], np.zeros(3)])
+
+    @property
     def duration(self) -> float:
         return float(self.times[-1])
 
@@ -136,6 +141,10 @@ class HoldAfter(Reference):
 
     inner: Reference
     t_end: float
+
+    @property
+    def eta0(self) -> np.ndarray:
+        return self.inner.eta0
 
     def sample(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         tt = np.asarray(t, dtype=float)

@@ -1,0 +1,179 @@
+"""Getting PWM to the thrusters: RC passthrough (channels 9-16) or ArduSub's mixer (channels 1-6).
+
+Passthrough (ardusub-facts section 4): on engage, neutral is sent on channels 9-16 first, then
+SERVOn_FUNCTION of each motor output is set to RCIN(8 + motor) and confirmed by PARAM_VALUE;
+only then may the controller's PWM go out. Passthrough bypasses ArduSub's arming checks and
+mixer, and MOT_n_DIRECTION: the allocator applies the directions. On release, neutral is sent
+for a few ticks, then the functions found at preflight (Motor1..8) are restored and confirmed,
+so that the pilot's joystick works again.
+
+Mixer: the wrench is sent as channels 1-6 (pitch, roll, throttle, yaw, forward, lateral) in
+ArduSub's MANUAL mode; release hands the channels back to RC.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from companion.link import PWM_NEUTRAL, Link
+from companion.preflight import RCIN_FUNCTION_BASE, VehicleSetup
+
+__all__ = ["PassthroughOutput", "MixerOutput", "NEUTRAL8"]
+
+log = logging.getLogger(__name__)
+
+NEUTRAL8 = np.full(8, PWM_NEUTRAL, dtype=int)
+
+
+class PassthroughOutput:
+    """Per-thruster PWM on RC channels 9..16 with SERVO function switching and restoring."""
+
+    def __init__(self, link: Link, setup: VehicleSetup, *, neutral_ticks: int = 3,
+                 param_timeout: float = 2.0) -> None:
+        self.link = link
+        self.setup = setup
+        self.neutral_ticks = neutral_ticks
+        self.param_timeout = param_timeout
+        self.in_passthrough = False     # we have (or may have) set the functions to RCIN
+        self.ready = False
+        self._deadline = math.inf
+        self._neutral_left = 0
+        self._restoring = False
+        self.last_pwm: np.ndarray = NEUTRAL8.copy()
+        self.sent = 0
+
+    # motor m (1..8) is commanded on channel 8 + m
+    def _channels(self, pwm: np.ndarray) -> dict[int, int]:
+        return {8 + m: int(pwm[m - 1]) for m in range(1, 9)}
+
+    def _passthrough_values(self) -> dict[str, float]:
+        return {f"SERVO{s}_FUNCTION": float(RCIN_FUNCTION_BASE + 8 + m)
+                for m, s in self.setup.servo_of_motor.items()}
+
+    def _restore_values(self) -> dict[str, float]:
+        return {f"SERVO{s}_FUNCTION": float(fn) for s, fn in self.setup.original_functions.items()}
+
+    def _send(self, pwm: np.ndarray) -> None:
+        self.last_pwm = np.asarray(pwm, dtype=int)
+        self.link.send_motor_pwm(self._channels(self.last_pwm))
+        self.sent += 1
+
+    def neutral(self) -> None:
+        self._send(NEUTRAL8)
+
+    def begin(self, now: float) -> None:
+        """Start engaging: neutral first, then ask for RCIN9..16 on the motor outputs."""
+        self.ready = False
+        self._restoring = False
+        self.neutral()
+        self.in_passthrough = True
+        for name, value in self._passthrough_values().items():
+            self.link.set_param(name, value)
+        self._deadline = now + self.param_timeout
+
+    def engage_step(self, now: float) -> bool | None:
+        """True once confirmed, None while waiting (neutral sent), False on timeout."""
+        if self.ready:
+            return True
+        want = self._passthrough_values()
+        if all(self.link.params.get(n) == v for n, v in want.items()):
+            self.ready = True
+            log.info("passthrough confirmed: SERVO functions %s", sorted(int(v) for v in want.values()))
+            return True
+        self.neutral()
+        if now > self._deadline:
+            return False
+        for n, v in want.items():       # re-ask for the ones not yet confirmed
+            if self.link.params.get(n) != v:
+                self.link.set_param(n, v)
+        return None
+
+    def command(self, pwm: np.ndarray) -> None:
+        if not self.ready:
+            self.neutral()
+            return
+        self._send(pwm)
+
+    def begin_release(self, now: float) -> None:
+        self.ready = False
+        self._neutral_left = self.neutral_ticks
+        self._restoring = False
+        self._deadline = now + self.param_timeout + self.neutral_ticks
+
+    def release_step(self, now: float) -> bool:
+        """Neutral for ``neutral_ticks``, then restore the functions; True when all confirmed."""
+        if not self.in_passthrough:
+            return True
+        self.neutral()
+        if self._neutral_left > 0:
+            self._neutral_left -= 1
+            return False
+        want = self._restore_values()
+        if all(self.link.params.get(n) == v for n, v in want.items()):
+            self.in_passthrough = False
+            self._restoring = False
+            log.info("SERVO functions restored: %s", sorted(int(v) for v in want.values()))
+            return True
+        if not self._restoring or now > self._deadline:
+            self._restoring = True
+            self._deadline = now + self.param_timeout
+            for n, v in want.items():
+                if self.link.params.get(n) != v:
+                    self.link.set_param(n, v)
+        return False
+
+    def idle(self) -> None:
+        """Outside ACTIVE: while the outputs may still be in passthrough, hold them at neutral."""
+        if self.in_passthrough:
+            self.neutral()
+
+    def forget_link(self) -> None:
+        """The link dropped: after reconnecting, preflight finds out whether a restore is needed."""
+        self.ready = False
+
+
+class MixerOutput:
+    """Wrench as ArduSub channels 1-6 (MANUAL mode); motor directions are ArduSub's business."""
+
+    CHANNELS = (1, 2, 3, 4, 5, 6)
+
+    def __init__(self, link: Link) -> None:
+        self.link = link
+        self.ready = False
+        self.in_passthrough = False
+        self.last_pwm: np.ndarray = NEUTRAL8.copy()
+        self.sent = 0
+
+    def begin(self, now: float) -> None:
+        self.ready = True
+        self.neutral()
+
+    def engage_step(self, now: float) -> bool | None:
+        return True
+
+    def send_channels(self, channels: dict[int, int]) -> None:
+        self.link.send_motor_pwm(channels)
+        self.sent += 1
+
+    def neutral(self) -> None:
+        self.send_channels({c: PWM_NEUTRAL for c in self.CHANNELS})
+
+    def command(self, pwm: np.ndarray) -> None:  # pragma: no cover - mixer sends channels instead
+        raise TypeError("MixerOutput takes channel values: use send_channels")
+
+    def begin_release(self, now: float) -> None:
+        self.ready = False
+
+    def release_step(self, now: float) -> bool:
+        self.neutral()
+        self.link.release_channels(self.CHANNELS)
+        return True
+
+    def idle(self) -> None:
+        return None
+
+    def forget_link(self) -> None:
+        self.ready = False

@@ -1,0 +1,374 @@
+"""The companion: one tick of MAVLink in -> state -> supervisor -> NMPC (+ L1) -> PWM -> MAVLink out.
+
+:class:`Companion` owns the stateful pieces (link, state estimator, supervisor, output,
+controller) and wires them with plain function calls; :meth:`Companion.tick` is what the
+fixed-rate loop calls, and what lockstep tests call directly with their own clock.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from companion.allocation import Allocator
+from companion.control import (ControlResult, ControllerConfig, TrackingController,
+                               load_controller_config)
+from companion.config import ConfigError
+from companion.link import Link
+from companion.model import load_vehicle
+from companion.output import NEUTRAL8, MixerOutput, PassthroughOutput
+from companion.preflight import PARAMS_TO_READ, PreflightError, VehicleSetup, check_vehicle
+from companion.settings import CompanionConfig, build_reference
+from companion.state import StateEstimator
+from companion.supervisor import Inputs, Mode, Supervisor
+from companion.thrusters import load_thrusters
+
+__all__ = ["Companion", "TickReport"]
+
+log = logging.getLogger(__name__)
+
+ARMED_FLAG = 128   # MAV_MODE_FLAG_SAFETY_ARMED
+
+
+@dataclass
+class TickReport:
+    now: float
+    mode: Mode
+    pwm: np.ndarray | None = None          # eight motor PWMs sent this tick (None: nothing sent)
+    result: ControlResult | None = None
+    x: np.ndarray | None = None
+    x_ref: np.ndarray | None = None
+    tick_ms: float = 0.0
+
+
+@dataclass
+class Counters:
+    ticks: int = 0
+    solver_failures: int = 0
+    nonfinite: int = 0
+    reconnects: int = 0
+    releases: dict[str, int] = field(default_factory=dict)
+
+
+def at_rate(ctrl: ControllerConfig, period: float) -> ControllerConfig:
+    """The controller preset run at the companion's tick ``period`` (L1 at the tick).
+
+    The NMPC interval ``nmpc.dt`` must be a whole number of ticks.
+    """
+    every = round(ctrl.nmpc.dt / period)
+    if every < 1 or abs(every * period - ctrl.nmpc.dt) > 1e-9:
+        raise ConfigError(f"{ctrl.source}: {ctrl.preset}.nmpc.dt = {ctrl.nmpc.dt:g} s must be a whole "
+                          f"multiple of the companion loop period {period:g} s (loop.rate_hz)")
+    return dataclasses.replace(ctrl, control_dt=period, nmpc_every=every)
+
+
+class Companion:
+    """The vehicle-side autopilot service."""
+
+    def __init__(self, cfg: CompanionConfig, *, engage_now: bool = False,
+                 clock: Callable[[], float] = time.monotonic,
+                 telemetry: Any = None) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.engage_now = engage_now
+        self.telemetry = telemetry
+        self.vehicle = load_vehicle(cfg.vehicle)
+        self.thrusters = load_thrusters(cfg.vehicle)
+        self.controller_cfg = at_rate(load_controller_config(cfg.controller_file, cfg.controller_preset),
+                                      cfg.period)
+        self.link = Link(cfg.connect, source_system=cfg.source_system,
+                         source_component=cfg.source_component, target_system=cfg.target_system,
+                         target_component=cfg.target_component, clock=clock)
+        self.estimator = StateEstimator()
+        self.supervisor = Supervisor()
+        self.counters = Counters()
+        self.setup: VehicleSetup | None = None
+        self.output: PassthroughOutput | MixerOutput | None = None
+        self.allocator: Allocator | None = None
+        self.controller: TrackingController | None = None
+        self.stop_requested = False
+        self._last_open_try = -math.inf
+        self._intervals_requested = False
+        self._engage_latched = False       # --engage-now: one request per run
+        self._engage_used = False
+        self._engaged_mode: int | None = None
+        self._t0 = 0.0
+        self._origin = np.zeros(3)
+        self._controller_ok = True
+        self._releasing = False
+        self.reference: Any = None
+
+    # -- vehicle status from the heartbeat --------------------------------------------------
+    @property
+    def armed(self) -> bool:
+        hb = self.link.vehicle_heartbeat
+        return bool(hb is not None and hb.base_mode & ARMED_FLAG)
+
+    @property
+    def vehicle_mode(self) -> int | None:
+        hb = self.link.vehicle_heartbeat
+        return None if hb is None else int(hb.custom_mode)
+
+    # -- link management --------------------------------------------------------------------
+    def _ensure_link(self, now: float) -> None:
+        if self.link.is_open:
+            return
+        if now - self._last_open_try < self.cfg.reconnect_period:
+            return
+        self._last_open_try = now
+        try:
+            self.link.open()
+        except Exception as exc:  # LinkError or socket errors: retry later
+            log.warning("link: %s (retrying every %.1f s)", exc, self.cfg.reconnect_period)
+            return
+        self.counters.reconnects += 1
+        self._on_new_link()
+
+    def _on_new_link(self) -> None:
+        self.estimator.reset()
+        self._intervals_requested = False
+        self.setup = None
+        self.link.params.clear()
+        if self.output is not None:
+            self.output.forget_link()
+
+    def _request_rates(self) -> None:
+        from pymavlink import mavutil
+
+        m = mavutil.mavlink
+        self.link.set_message_interval(m.MAVLINK_MSG_ID_ATTITUDE, self.cfg.attitude_hz)
+        self.link.set_message_interval(m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.position_hz)
+        if self.cfg.servo_hz > 0:
+            self.link.set_message_interval(m.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, self.cfg.servo_hz)
+        self._intervals_requested = True
+
+    def _handle(self, msg: Any, now: float) -> None:
+        t = msg.get_type()
+        if t == "ATTITUDE":
+            self.estimator.on_attitude(now, int(msg.time_boot_ms), msg.roll, msg.pitch, msg.yaw,
+                                       msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        elif t == "LOCAL_POSITION_NED":
+            self.estimator.on_position(now, int(msg.time_boot_ms), msg.x, msg.y, msg.z,
+                                       msg.vx, msg.vy, msg.vz)
+
+    def _poll(self, now: float) -> None:
+        for msg in self.link.poll():
+            self._handle(msg, now)
+
+    # -- preflight ---------------------------------------------------------------------------
+    def preflight(self) -> VehicleSetup:
+        """Read and check the vehicle's parameters (blocking, outside ACTIVE only)."""
+        names = list(PARAMS_TO_READ) + ["SYSID_MYGCS"]
+        got = self.link.read_params(names, timeout=3.0,
+                                    on_message=lambda m: self._handle(m, self.clock()))
+        if "SYSID_MYGCS" not in got:
+            got.update(self.link.read_params(["MAV_GCS_SYSID"], timeout=2.0))
+        missing = [n for n in PARAMS_TO_READ if n not in got]
+        if missing:
+            raise PreflightError(f"preflight: the vehicle did not answer for parameter {missing[0]}")
+        setup = check_vehicle(got, source_system=self.cfg.source_system, output=self.cfg.output)
+        for w in setup.warnings:
+            log.warning("preflight: %s", w)
+        needs_restore = {f"SERVO{s}_FUNCTION": float(fn) for s, fn in setup.original_functions.items()
+                         if got.get(f"SERVO{s}_FUNCTION") != float(fn)}
+        if needs_restore:
+            log.warning("preflight: restoring SERVO functions left in passthrough: %s", needs_restore)
+            if not self.link.write_params(needs_restore, timeout=self.cfg.param_timeout * 2):
+                raise PreflightError("preflight: could not restore the SERVO functions: "
+                                     "run rov-companion restore-vehicle")
+        self.setup = setup
+        dirs = setup.motor_directions
+        self.allocator = Allocator(self.thrusters.with_directions(dirs))
+        if self.cfg.output == "passthrough":
+            self.output = PassthroughOutput(self.link, setup, neutral_ticks=self.cfg.neutral_ticks,
+                                            param_timeout=self.cfg.param_timeout)
+        else:
+            self.output = MixerOutput(self.link)
+        log.info("preflight passed: MOT_n_DIRECTION %s, RC_OVERRIDE_TIME %.1f s, output %s",
+                 list(dirs), setup.override_timeout, self.cfg.output)
+        return setup
+
+    # -- judgement ---------------------------------------------------------------------------
+    def _engage_requested(self, mode: Mode) -> bool:
+        vm = self.vehicle_mode
+        if self.engage_now:
+            if mode is Mode.STANDBY and not self._engage_used:
+                if self._engage_latched:
+                    return True
+                self._engage_latched = True     # absent this tick, present from the next
+                return False
+            return self._engage_used and mode is Mode.ACTIVE and vm == self._engaged_mode
+        return vm == self.cfg.engage_mode
+
+    def _limits(self, x: np.ndarray, active: bool) -> tuple[bool, str]:
+        z = x[2]
+        if z > self.cfg.max_depth:
+            return False, f"depth {z:.1f} m > max_depth {self.cfg.max_depth:.1f} m"
+        if z < self.cfg.min_depth:
+            return False, f"depth {z:.1f} m < min_depth {self.cfg.min_depth:.1f} m"
+        tilt = max(abs(x[3]), abs(x[4]))
+        if tilt > self.cfg.max_tilt:
+            return False, f"tilt {tilt:.2f} rad > max_tilt {self.cfg.max_tilt:.2f} rad"
+        if active:
+            r = float(np.linalg.norm(x[:2] - self._origin[:2]))
+            if r > self.cfg.max_radius:
+                return False, f"{r:.1f} m from the engage point > max_radius {self.cfg.max_radius:.1f} m"
+        return True, ""
+
+    def _inputs(self, now: float, x: np.ndarray) -> Inputs:
+        mode = self.supervisor.mode
+        att_age, pos_age = self.estimator.ages(now)
+        limits_ok, why = self._limits(x, mode is Mode.ACTIVE)
+        return Inputs(
+            link_alive=self.link.is_open and self.link.heartbeat_age(now) < self.cfg.heartbeat_timeout,
+            preflight_done=self.setup is not None,
+            armed=self.armed,
+            engage_requested=self._engage_requested(mode),
+            telemetry_fresh=att_age < self.cfg.stale_after and pos_age < self.cfg.stale_after,
+            position_available=self.estimator.has_position,
+            controller_ok=self._controller_ok,
+            limits_ok=limits_ok, limit_reason=why,
+            stop_requested=self.stop_requested,
+        )
+
+    # -- the tick ----------------------------------------------------------------------------
+    def tick(self, now: float | None = None) -> TickReport:
+        now = self.clock() if now is None else now
+        t_start = time.perf_counter()
+        self.counters.ticks += 1
+        self._ensure_link(now)
+        self._poll(now)
+        self.link.heartbeat_if_due(now)
+        alive = self.link.is_open and self.link.heartbeat_age(now) < self.cfg.heartbeat_timeout
+        if alive and not self._intervals_requested:
+            self._request_rates()
+        x = self.estimator.state()
+        sup = self.supervisor
+        if sup.mode is Mode.PREFLIGHT and self.setup is None and alive:
+            self.preflight()
+        inputs = self._inputs(now, x)
+        inputs.release_done = False
+        prev = sup.mode
+        mode = sup.update(inputs)
+        report = TickReport(now, mode, x=x)
+        if mode is Mode.ACTIVE:
+            if prev is not Mode.ACTIVE:
+                self._engage(now, x)
+            report = self._active(now, x, report)
+            if report.mode is not Mode.ACTIVE:
+                mode = report.mode
+        if mode is Mode.RELEASING:
+            if not self._releasing:
+                self._releasing = True
+                cause = sup.release_cause
+                self.counters.releases[cause] = self.counters.releases.get(cause, 0) + 1
+                if self.output is not None:
+                    self.output.begin_release(now)
+            done = self.output.release_step(now) if self.output is not None else True
+            report.pwm = NEUTRAL8.copy() if self.output is not None and self.output.sent else None
+            if done:
+                inputs.release_done = True
+                mode = sup.update(inputs)
+                report.mode = mode
+                self._releasing = False
+        elif mode is not Mode.ACTIVE and self.output is not None:
+            before = self.output.sent
+            self.output.idle()
+            if self.output.sent != before:
+                report.pwm = NEUTRAL8.copy()
+        if mode is Mode.WAIT_LINK and prev is not Mode.WAIT_LINK:
+            self.link.close()
+            self._on_new_link()
+        if report.mode is not Mode.RELEASING:
+            self._releasing = False
+        report.tick_ms = (time.perf_counter() - t_start) * 1e3
+        if self.telemetry is not None:
+            self.telemetry.log_tick(self, report)
+        return report
+
+    def _engage(self, now: float, x: np.ndarray) -> None:
+        self._engaged_mode = self.vehicle_mode
+        self._engage_used = True
+        self._origin = x[:3].copy()
+        self._t0 = now
+        self._controller_ok = True
+        reference = build_reference(self.cfg, self._origin)
+        self.reference = reference
+        controller_vehicle = self.vehicle
+        self.controller = TrackingController(controller_vehicle, self.controller_cfg, reference,
+                                             use_l1=self.cfg.use_l1)
+        self.controller.reset(x)
+        assert self.output is not None
+        self.output.begin(now)
+        log.info("engaged at %s: %s trajectory (%s), controller %s%s", np.round(x[:3], 2),
+                 self.cfg.trajectory, self.cfg.placement, self.cfg.controller_preset,
+                 " + L1" if self.cfg.use_l1 else "")
+
+    def _fail(self, now: float, x: np.ndarray, report: TickReport, why: str) -> TickReport:
+        """Controller-side failure: neutral now and release at once."""
+        self._controller_ok = False
+        log.warning("controller failure: %s", why)
+        assert self.output is not None
+        inputs = self._inputs(now, x)
+        report.mode = self.supervisor.update(inputs)
+        report.pwm = NEUTRAL8.copy()
+        return report
+
+    def _active(self, now: float, x: np.ndarray, report: TickReport) -> TickReport:
+        assert self.output is not None and self.controller is not None and self.allocator is not None
+        ready = self.output.engage_step(now)
+        if ready is None:
+            report.pwm = NEUTRAL8.copy()
+            return report
+        if ready is False:
+            return self._fail(now, x, report, "SERVO functions not confirmed in time")
+        t = now - self._t0
+        report.x_ref = self.reference.state(t)[0]
+        try:
+            result = self.controller.step(t, x)
+        except Exception as exc:  # any controller exception is a solver failure: fail safe
+            self.counters.solver_failures += 1
+            return self._fail(now, x, report, f"controller raised {type(exc).__name__}: {exc}")
+        report.result = result
+        if not result.ok:
+            self.counters.solver_failures += 1
+            return self._fail(now, x, report, f"solver status {result.status}")
+        if not np.all(np.isfinite(result.tau)):
+            self.counters.nonfinite += 1
+            return self._fail(now, x, report, "non-finite wrench")
+        if isinstance(self.output, MixerOutput):
+            from companion.mixer import wrench_to_channels
+
+            channels = wrench_to_channels(result.tau, self.allocator.wrench_limits())
+            self.output.send_channels(channels)
+            report.pwm = None
+            return report
+        pwm, _ = self.allocator.wrench_to_pwm(result.tau)
+        if not np.all(np.isfinite(pwm)):
+            self.counters.nonfinite += 1
+            return self._fail(now, x, report, "non-finite PWM")
+        self.output.command(pwm)
+        report.pwm = np.asarray(pwm, dtype=int)
+        return report
+
+    # -- shutdown ----------------------------------------------------------------------------
+    def shutdown(self, timeout: float = 3.0) -> None:
+        """Release (neutral, restore the SERVO functions) before exiting; bounded in time."""
+        self.stop_requested = True
+        deadline = self.clock() + timeout
+        period = self.cfg.period
+        while self.clock() < deadline:
+            rep = self.tick()
+            if rep.mode not in (Mode.ACTIVE, Mode.RELEASING) and \
+                    (self.output is None or not self.output.in_passthrough):
+                break
+            time.sleep(period)
+        if self.output is not None and self.output.in_passthrough:
+            log.error("shutdown: SERVO functions could not be restored: run rov-companion restore-vehicle")
+        self.link.close()

@@ -91,7 +91,8 @@ class MavClient:
     # -- receiving -----------------------------------------------------------------------------
     def wait(self, mtype: str | list[str], cond: Callable[[Any], Any] | None = None,
              timeout: float | None = None) -> Any:
-        """The next message of ``mtype`` (name or list) for which ``cond`` holds."""
+        """The next message of ``mtype`` (name or list) for which ``cond`` holds; everything
+        received before it is discarded (use a list of types to see several kinds in order)."""
         limit = self.timeout if timeout is None else timeout
         deadline = time.monotonic() + limit
         while True:

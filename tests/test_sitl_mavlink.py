@@ -82,9 +82,10 @@ def test_sets_modes(emu, gcs):
 
 
 def test_commands_for_another_system_are_not_handled(emu, gcs):
-    gcs.mav.command_long_send(7, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
-    assert gcs.arm().result == 0                                # only this one is answered
-    assert gcs.drain() >= 0 and emu.snapshot().armed
+    gcs.mav.command_long_send(7, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)   # arm system 7
+    gcs.mav.param_request_read_send(1, 1, b"FRAME_CONFIG", -1)      # handled in order after it
+    assert gcs.wait(["COMMAND_ACK", "PARAM_VALUE"]).get_type() == "PARAM_VALUE"
+    assert not emu.snapshot().armed
     assert gcs.command(31337).result == 3                       # unknown command: UNSUPPORTED
 
 

@@ -236,3 +236,13 @@ def test_depth_hold_standin_pushes_back_to_depth():
     x[2] = 1.5                                        # sank 0.5 m
     out = sub.update(0.1, x)
     assert all(out[4:8] < 1500)                       # vertical thrusters push up (-Z) [1]
+
+
+def test_joystick_overrides_channels_9_to_11_and_so_passthrough_thrusters():
+    """ArduSub's MANUAL_CONTROL also overrides lights (RC9_MIN, RC10_MIN) and the video switch
+    (1100) on channels 9-11: with passthrough, a joystick drives thrusters 1-3 full reverse."""
+    sub = make_sub()
+    passthrough(sub)
+    sub.manual_control(255, 1, 0, 0, 500, 0, 0.0)
+    out = sub.update(0.0)
+    assert list(out[:3]) == [1100, 1100, 1100] and list(out[3:8]) == [0] * 5

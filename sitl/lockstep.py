@@ -1,0 +1,79 @@
+"""The companion flying the emulator in lockstep, over loopback MAVLink, deterministically.
+
+Each control period the emulator advances ``period`` of simulated time (its telemetry is then in
+the companion's socket), and the companion ticks once with the emulator's clock. The override it
+sends is read by the emulator at its next physics step. No sleeps: time only moves when
+:meth:`Flight.step` says so.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Iterator
+
+import numpy as np
+
+from companion.service import Companion, TickReport
+from companion.settings import load_companion_config
+from sitl.emulator import Emulator
+from sitl.testing import MavClient, running_emulator
+
+__all__ = ["Flight", "flight"]
+
+
+@dataclass
+class Flight:
+    emu: Emulator
+    companion: Companion
+    gcs: MavClient
+    reports: list[TickReport] = field(default_factory=list)
+    thruster_pwm: list[np.ndarray] = field(default_factory=list)   # emulator side, after each step
+    times: list[float] = field(default_factory=list)
+
+    @property
+    def period(self) -> float:
+        return self.companion.cfg.period
+
+    def step(self, n: int = 1) -> TickReport:
+        """Advance n control periods; returns the last tick's report."""
+        rep = None
+        for _ in range(n):
+            self.emu.advance(self.period)
+            rep = self.companion.tick(self.emu.time)
+            self.reports.append(rep)
+            self.thruster_pwm.append(self.emu.snapshot().thruster_pwm.copy())
+            self.times.append(self.emu.time)
+        assert rep is not None
+        return rep
+
+    def run_until(self, predicate: Any, max_seconds: float) -> TickReport:
+        """Step until ``predicate(report)`` holds; raises AssertionError after ``max_seconds``."""
+        for _ in range(int(round(max_seconds / self.period))):
+            rep = self.step()
+            if predicate(rep):
+                return rep
+        raise AssertionError(f"condition not reached within {max_seconds} s of simulated time "
+                             f"(mode {self.companion.supervisor.mode.value})")
+
+    def position_errors(self) -> np.ndarray:
+        return np.array([np.linalg.norm(r.x[:3] - r.x_ref[:3]) for r in self.reports
+                         if r.x_ref is not None and r.x is not None])
+
+    def servo_functions(self) -> list[int]:
+        return [int(self.emu.get_param(f"SERVO{s}_FUNCTION")) for s in range(1, 9)]
+
+
+@contextmanager
+def flight(*, engage_now: bool = False, emulator: dict[str, Any] | None = None,
+           config: str = "companion.yaml", **overrides: Any) -> Iterator[Flight]:
+    """An emulator (lockstep, loopback, free port), a GCS client (system 250) and a companion."""
+    with running_emulator(lockstep=True, **(emulator or {})) as emu:
+        url = f"tcp:127.0.0.1:{emu.ports[0]}"
+        cfg = load_companion_config(config, connect=url, **overrides)
+        comp = Companion(cfg, engage_now=engage_now, clock=lambda: emu.time)
+        with MavClient(emu.ports[0], source_system=250) as gcs:
+            try:
+                yield Flight(emu, comp, gcs)
+            finally:
+                comp.link.close()

@@ -1,0 +1,196 @@
+"""rov-companion against rov-sitl over loopback MAVLink, in lockstep (issue 6).
+
+The bound on tracking error comes from `rov-bench paper --preset tracking` (sine, no
+disturbance: well under 0.1 m mean once converged); here the vehicle also starts at rest on
+the reference, so 0.15 m over the first 15 s is a generous but meaningful bound (an untracked
+sine drifts metres away within seconds, see `rov-bench plant --condition current`).
+"""
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from companion.control import ControlResult
+from companion.preflight import PreflightError
+from companion.supervisor import Mode
+from sitl.lockstep import flight
+
+GUIDED, MANUAL = 4, 19
+MOTORS = list(range(33, 41))
+PASSTHROUGH = list(range(59, 67))
+M = mavutil.mavlink
+
+
+def engage(f, via_mode=True):
+    f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
+    f.gcs.arm()
+    if via_mode:
+        f.gcs.set_mode(GUIDED)
+    f.run_until(lambda r: r.mode is Mode.ACTIVE and f.companion.output.ready, 3.0)
+    assert f.servo_functions() == PASSTHROUGH
+    f.step(10)
+    assert f.companion.supervisor.mode is Mode.ACTIVE
+
+
+def all_neutral(pwm):
+    return bool(np.all(np.asarray(pwm) == 1500))
+
+
+def time_to_neutral(f, start_index):
+    """Simulated time from the cause to the tick that sent neutral for good.
+
+    The emulator applies an override at its next physics step, so the thrusters it reports one
+    period later must be neutral too (checked here), and stay neutral while the companion is
+    releasing (after the SERVO functions are restored, ArduSub's own mode drives them).
+    """
+    for i in range(start_index, len(f.reports) - 1):
+        if f.reports[i].pwm is not None and all_neutral(f.reports[i].pwm):
+            j = i + 1
+            assert all_neutral(f.thruster_pwm[j]), "thrusters not at 1500"
+            while j < len(f.reports) and f.reports[j].mode is Mode.RELEASING:
+                assert all_neutral(f.thruster_pwm[j]), "thrusters not held at 1500"
+                j += 1
+            return f.times[i] - f.times[start_index - 1]
+    raise AssertionError("the companion never sent neutral")
+
+
+def test_end_to_end_tracks_sine():
+    with flight() as f:
+        engage(f)
+        f.step(int(15 / f.period))
+        err = f.position_errors()
+        assert err.mean() < 0.15, err.mean()
+        assert f.companion.counters.solver_failures == 0
+        # the thrusters were really driven by the companion
+        assert max(np.abs(np.array(f.thruster_pwm[-50:]) - 1500).max(axis=1)) > 20
+        # the vehicle went where the reference went: 0.5 m/s along x for 15 s
+        x = f.reports[-1].x
+        assert x[0] - f.reports[0].x[0] > 6.0
+
+
+CAUSES = {
+    # cause -> (how to trigger, bound on time to neutral: control period + telemetry period)
+    "pilot mode change": (lambda f: f.gcs.set_mode(MANUAL), 0.05 + 1.0),
+    "disarmed": (lambda f: f.gcs.disarm(), 0.05 + 1.0),
+    "stop requested": (lambda f: setattr(f.companion, "stop_requested", True), 0.05 + 0.02),
+    "stale telemetry": (lambda f: f.gcs.set_message_interval(M.MAVLINK_MSG_ID_ATTITUDE, -1),
+                        0.05 + 0.3 + 0.05),
+}
+
+
+@pytest.mark.parametrize("cause", sorted(CAUSES))
+def test_release_causes_end_neutral_and_restored(cause):
+    trigger, bound = CAUSES[cause]
+    with flight() as f:
+        engage(f)
+        assert not all_neutral(f.thruster_pwm[-1])
+        trigger(f)
+        start = len(f.thruster_pwm)
+        f.run_until(lambda r: r.mode in (Mode.STANDBY, Mode.FAILSAFE), 3.0)
+        assert f.companion.supervisor.release_cause == cause
+        assert time_to_neutral(f, start) <= bound + 1e-9
+        assert f.servo_functions() == MOTORS
+        f.step(5)
+        # never resumes by itself
+        assert f.companion.supervisor.mode is not Mode.ACTIVE
+
+
+def _fake_failure(kind):
+    def step(t, x):
+        z = np.zeros(6)
+        if kind == "solver":
+            return ControlResult(z, z, z, z, False, "Maximum_Iterations_Exceeded", 1.0)
+        if kind == "nan":
+            return ControlResult(np.full(6, np.nan), z, z, z, True, "Solve_Succeeded", 1.0)
+        raise RuntimeError("CasADi crashed")
+    return step
+
+
+@pytest.mark.parametrize("kind", ["solver", "nan", "exception"])
+def test_controller_failures_release_within_one_period(kind):
+    with flight() as f:
+        engage(f)
+        f.companion.controller.step = _fake_failure(kind)
+        start = len(f.thruster_pwm)
+        rep = f.step()
+        assert all_neutral(rep.pwm)
+        f.run_until(lambda r: r.mode is Mode.FAILSAFE, 2.0)
+        assert f.companion.supervisor.release_cause == "controller failure"
+        assert time_to_neutral(f, start) <= 0.05 + 1e-9
+        assert f.servo_functions() == MOTORS
+        # cleared only by the operator, then a fresh engage works again
+        f.gcs.set_mode(MANUAL)
+        f.run_until(lambda r: r.mode is Mode.STANDBY, 2.0)
+
+
+def test_depth_limit_releases():
+    with flight(max_depth=1.5) as f:
+        engage(f)
+        f.run_until(lambda r: r.mode is not Mode.ACTIVE, 5.0)
+        assert f.companion.supervisor.release_cause.startswith("limit: depth")
+        start = len(f.thruster_pwm) - 1
+        f.run_until(lambda r: r.mode is Mode.FAILSAFE, 2.0)
+        assert time_to_neutral(f, start) <= 0.05 + 0.02 + 1e-9
+        assert f.servo_functions() == MOTORS
+
+
+def test_heartbeat_loss_releases():
+    with flight() as f:
+        engage(f)
+        f.gcs.set_message_interval(M.MAVLINK_MSG_ID_HEARTBEAT, -1)
+        f.run_until(lambda r: r.mode is not Mode.ACTIVE, 4.0)
+        assert f.companion.supervisor.release_cause == "heartbeat lost"
+        assert all_neutral(f.companion.output.last_pwm)
+
+
+def test_disarmed_passthrough_vehicle_gets_only_neutral():
+    """The vehicle was left in passthrough (SERVO = RCIN9..16) and is disarmed: ArduSub would
+    pass any PWM through. The companion restores the functions and sends nothing but 1500."""
+    with flight(emulator=dict(params={f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)})) as f:
+        f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
+        assert f.servo_functions() == MOTORS
+        f.gcs.set_mode(GUIDED)            # asks for engage, but the vehicle is disarmed
+        f.step(int(2 / f.period))
+        assert f.companion.supervisor.mode is Mode.STANDBY
+        for rep in f.reports:
+            assert rep.pwm is None or all_neutral(rep.pwm)
+        # no pulse (0 us, passthrough without override) or neutral: never thrust
+        assert all(set(np.asarray(p).tolist()) <= {0.0, 1500.0} for p in f.thruster_pwm)
+        assert all(all_neutral(p) for p in f.thruster_pwm[-10:])
+
+
+def test_engage_now_with_reversed_motor_3():
+    """MOT_3_DIRECTION = -1 (motor 3 physically reversed): the companion applies it and tracks."""
+    with flight(engage_now=True, emulator=dict(params={"MOT_3_DIRECTION": -1})) as f:
+        f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
+        f.gcs.arm()
+        f.run_until(lambda r: r.mode is Mode.ACTIVE, 2.0)
+        assert f.companion.setup.motor_directions[2] == -1
+        f.step(int(10 / f.period))
+        assert f.position_errors().mean() < 0.15
+        assert f.companion.supervisor.mode is Mode.ACTIVE
+
+
+def test_ignoring_mot_direction_would_fail():
+    """Control experiment: the same reversed motor with the companion told it is normal."""
+    with flight(engage_now=True, emulator=dict(params={"MOT_3_DIRECTION": -1})) as f:
+        f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
+        comp = f.companion
+        comp.allocator = type(comp.allocator)(comp.thrusters.with_directions([1] * 8))
+        f.gcs.arm()
+        f.run_until(lambda r: r.mode is Mode.ACTIVE, 2.0)
+        err = []
+        for _ in range(int(10 / f.period)):
+            rep = f.step()
+            if rep.mode is not Mode.ACTIVE:
+                break
+            err.append(np.linalg.norm(rep.x[:3] - rep.x_ref[:3]))
+        assert rep.mode is not Mode.ACTIVE or np.mean(err) > 0.15
+
+
+def test_preflight_refuses_with_one_line_fix():
+    with flight(emulator=dict(params={"RC_OVERRIDE_TIME": -1})) as f:
+        with pytest.raises(PreflightError) as info:
+            f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
+        msg = str(info.value)
+        assert "set RC_OVERRIDE_TIME = 1" in msg and "\n" not in msg

@@ -108,6 +108,9 @@ def run_service(args: argparse.Namespace) -> int:
         if args.duration is not None and now - start >= args.duration:
             companion.stop_requested = True
         rep = companion.tick(now)
+        if companion.blocking_work:
+            companion.blocking_work = False
+            loop.resync()
         healthy = companion.link.is_open and companion.supervisor.mode not in (Mode.WAIT_LINK, Mode.FAILSAFE)
         if healthy:
             notifier.watchdog()

@@ -50,6 +50,12 @@ class RateLoop:
         self.sleep = sleep
         self.should_stop = should_stop
         self.stats = LoopStats()
+        self._resync = False
+
+    def resync(self) -> None:
+        """Called by a tick that legitimately blocked (connection setup, preflight): the schedule
+        restarts after it and the tick is not counted as an overrun."""
+        self._resync = True
 
     def run(self, max_ticks: int | None = None, max_seconds: float | None = None) -> LoopStats:
         start = self.clock()
@@ -66,8 +72,12 @@ class RateLoop:
                 now = self.clock()
             self.tick(now)
             end = self.clock()
-            self.stats.record(now - deadline, end - now)
             k += 1
+            if self._resync:
+                self._resync = False
+                start, k = end, 0
+                continue
+            self.stats.record(now - deadline, end - now)
             if end > start + k * self.period:
                 first_future = int(math.ceil((end - start) / self.period))
                 self.stats.overruns += 1

@@ -103,6 +103,8 @@ class Companion:
         self._controller_ok = True
         self._releasing = False
         self.reference: Any = None
+        self._failed_solves = 0
+        self.blocking_work = False   # set by a tick that did blocking setup (preflight)
 
     # -- vehicle status from the heartbeat --------------------------------------------------
     @property
@@ -190,6 +192,12 @@ class Companion:
                                             param_timeout=self.cfg.param_timeout)
         else:
             self.output = MixerOutput(self.link)
+        if self.controller is None:
+            # built once (CasADi setup takes a while); the reference is placed at engage time
+            self.controller = TrackingController(self.vehicle, self.controller_cfg,
+                                                 build_reference(self.cfg, np.zeros(3)),
+                                                 use_l1=self.cfg.use_l1)
+        self.blocking_work = True
         log.info("preflight passed: MOT_n_DIRECTION %s, RC_OVERRIDE_TIME %.1f s, output %s",
                  list(dirs), setup.override_timeout, self.cfg.output)
         return setup
@@ -298,11 +306,11 @@ class Companion:
         self._origin = x[:3].copy()
         self._t0 = now
         self._controller_ok = True
+        self._failed_solves = 0
         reference = build_reference(self.cfg, self._origin)
         self.reference = reference
-        controller_vehicle = self.vehicle
-        self.controller = TrackingController(controller_vehicle, self.controller_cfg, reference,
-                                             use_l1=self.cfg.use_l1)
+        assert self.controller is not None
+        self.controller.trajectory = reference
         self.controller.reset(x)
         assert self.output is not None
         self.output.begin(now)
@@ -337,8 +345,17 @@ class Companion:
             return self._fail(now, x, report, f"controller raised {type(exc).__name__}: {exc}")
         report.result = result
         if not result.ok:
+            # a failed solve is never applied; the shifted previous plan may bridge a few ticks
             self.counters.solver_failures += 1
-            return self._fail(now, x, report, f"solver status {result.status}")
+            self._failed_solves += 1
+            has_plan = self.controller.nmpc.fallback(t) is not None
+            if not has_plan or self._failed_solves > self.cfg.max_failed_solves:
+                return self._fail(now, x, report, f"solver status {result.status} "
+                                  f"({self._failed_solves} in a row, plan {'left' if has_plan else 'none'})")
+            log.warning("solver status %s: flying the shifted previous plan (%d in a row)",
+                        result.status, self._failed_solves)
+        else:
+            self._failed_solves = 0
         if not np.all(np.isfinite(result.tau)):
             self.counters.nonfinite += 1
             return self._fail(now, x, report, "non-finite wrench")

@@ -49,6 +49,7 @@ class CompanionConfig:
     controller_file: str = "controller.yaml"
     controller_preset: str = "tracking"
     use_l1: bool = True
+    max_failed_solves: int = 3
 
     @property
     def period(self) -> float:
@@ -72,7 +73,7 @@ def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **ove
     eng.only(["mode"])
     lim.only(["max_depth", "min_depth", "max_radius", "max_tilt"])
     mis.only(["trajectory", "placement", "duration", "waypoints"])
-    ctl.only(["file", "preset", "l1"])
+    ctl.only(["file", "preset", "l1", "max_failed_solves"])
     connect = link.string("connect")
     try:
         parse_endpoint(connect)
@@ -107,6 +108,7 @@ def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **ove
         duration=mis.number("duration", 0.0, 1e6, 100.0), mission=mis,
         controller_file=ctl.string("file", "controller.yaml"),
         controller_preset=ctl.string("preset", "tracking"), use_l1=ctl.boolean("l1", True),
+        max_failed_solves=ctl.integer("max_failed_solves", 0, 20, 3),
     )
     for key, value in overrides.items():
         if value is None:

@@ -39,3 +39,4 @@ controller:
   file: controller.yaml         # NMPC + L1 presets
   preset: tracking
   l1: true
+  max_failed_solves: 3          # consecutive failed solves bridged by the shifted previous plan, then release

@@ -108,7 +108,7 @@ def _fake_failure(kind):
 
 @pytest.mark.parametrize("kind", ["solver", "nan", "exception"])
 def test_controller_failures_release_within_one_period(kind):
-    with flight() as f:
+    with flight(max_failed_solves=0) as f:
         engage(f)
         f.companion.controller.step = _fake_failure(kind)
         start = len(f.thruster_pwm)
@@ -121,6 +121,36 @@ def test_controller_failures_release_within_one_period(kind):
         # cleared only by the operator, then a fresh engage works again
         f.gcs.set_mode(MANUAL)
         f.run_until(lambda r: r.mode is Mode.STANDBY, 2.0)
+
+
+def test_single_failed_solve_is_bridged_by_the_previous_plan():
+    """A failed solve is never applied, but the shifted previous plan flies up to
+    controller.max_failed_solves (3) ticks; the 4th failure in a row releases."""
+    with flight() as f:
+        engage(f)
+        real_step = f.companion.controller.step
+        fail = _fake_failure("solver")
+        calls = {"n": 0}
+
+        def flaky(t, x):
+            calls["n"] += 1
+            res = real_step(t, x)          # keeps the plan and L1 going
+            if calls["n"] == 1:
+                return ControlResult(res.tau, res.tau_b, res.tau_l1, res.sigma_hat, False,
+                                     "Maximum_Iterations_Exceeded", res.solve_ms)
+            return res
+
+        f.companion.controller.step = flaky
+        rep = f.step()
+        assert rep.mode is Mode.ACTIVE and not all_neutral(rep.pwm)
+        f.step(5)
+        assert f.companion.supervisor.mode is Mode.ACTIVE
+        assert f.companion.counters.solver_failures == 1
+        f.companion.controller.step = fail
+        start = len(f.reports)
+        f.run_until(lambda r: r.mode is not Mode.ACTIVE, 1.0)
+        assert len(f.reports) - start == 4
+        assert all_neutral(f.reports[-1].pwm)
 
 
 def test_depth_limit_releases():

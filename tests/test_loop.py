@@ -54,3 +54,23 @@ def test_stops_when_asked():
                     should_stop=lambda: len(n) >= 7)
     assert loop.run().ticks == 7
     assert RateLoop(0.1, lambda now: None, clock=clock, sleep=clock.sleep).run(max_seconds=1.0).ticks == 10
+
+
+def test_resync_after_blocking_setup_is_not_an_overrun():
+    clock = FakeClock()
+    starts = []
+    loop = None
+
+    def tick(now):
+        starts.append(now)
+        if len(starts) == 2:
+            clock.t += 1.3          # preflight: blocking parameter reads
+            loop.resync()
+        else:
+            clock.t += 0.01
+
+    loop = RateLoop(0.05, tick, clock=clock, sleep=clock.sleep)
+    stats = loop.run(max_ticks=5)
+    assert stats.overruns == 0
+    assert starts[2] - starts[1] == pytest.approx(1.3)      # the schedule restarts after it
+    assert starts[3] - starts[2] == pytest.approx(0.05)

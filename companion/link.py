@@ -53,6 +53,10 @@ def parse_endpoint(url: str) -> str:
         "device such as /dev/ttyACM0,115200 (e.g. tcp:127.0.0.1:5777 on BlueOS, tcp:127.0.0.1:5760 for rov-sitl)")
 
 
+def _peer_closed() -> None:
+    raise ConnectionError("the vehicle closed the connection")
+
+
 class Link:
     """One MAVLink connection to one vehicle (target system/component), non-blocking polling."""
 
@@ -83,10 +87,14 @@ class Link:
         try:
             self.conn = mavutil.mavlink_connection(
                 self.url, source_system=self.source_system, source_component=self.source_component,
-                dialect="ardupilotmega", autoreconnect=False, robust_parsing=True)
+                dialect="ardupilotmega", autoreconnect=False, robust_parsing=True, retries=0)
         except Exception as exc:  # pymavlink raises plain Exceptions/OSErrors for every failure
             self.conn = None
             raise LinkError(f"connection '{self.url}': cannot open: {exc}") from None
+        if hasattr(self.conn, "handle_eof"):
+            # pymavlink's TCP class prints and carries on at EOF; make it a link error instead
+            self.conn.handle_eof = _peer_closed
+            self.conn.handle_disconnect = _peer_closed
         self.conn.WIRE_PROTOCOL_VERSION = "2.0"
         if hasattr(self.conn, "mav") and hasattr(self.conn.mav, "WIRE_PROTOCOL_VERSION"):
             self.conn.mav.WIRE_PROTOCOL_VERSION = "2.0"

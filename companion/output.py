@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 
 import numpy as np
 
@@ -44,6 +45,7 @@ class PassthroughOutput:
         self._restoring = False
         self.last_pwm: np.ndarray = NEUTRAL8.copy()
         self.sent = 0
+        self.last_send = 0.0   # perf_counter() when the last override left
 
     # motor m (1..8) is commanded on channel 8 + m
     def _channels(self, pwm: np.ndarray) -> dict[int, int]:
@@ -60,6 +62,7 @@ class PassthroughOutput:
         self.last_pwm = np.asarray(pwm, dtype=int)
         self.link.send_motor_pwm(self._channels(self.last_pwm))
         self.sent += 1
+        self.last_send = time.perf_counter()
 
     def neutral(self) -> None:
         self._send(NEUTRAL8)
@@ -146,6 +149,7 @@ class MixerOutput:
         self.in_passthrough = False
         self.last_pwm: np.ndarray = NEUTRAL8.copy()
         self.sent = 0
+        self.last_send = 0.0   # perf_counter() when the last override left
 
     def begin(self, now: float) -> None:
         self.ready = True
@@ -157,6 +161,7 @@ class MixerOutput:
     def send_channels(self, channels: dict[int, int]) -> None:
         self.link.send_motor_pwm(channels)
         self.sent += 1
+        self.last_send = time.perf_counter()
 
     def neutral(self) -> None:
         self.send_channels({c: PWM_NEUTRAL for c in self.CHANNELS})

@@ -45,6 +45,7 @@ class TickReport:
     x: np.ndarray | None = None
     x_ref: np.ndarray | None = None
     tick_ms: float = 0.0
+    latency_ms: float | None = None        # telemetry read (tick start) -> override handed to the socket
 
 
 @dataclass
@@ -296,6 +297,8 @@ class Companion:
         if report.mode is not Mode.RELEASING:
             self._releasing = False
         report.tick_ms = (time.perf_counter() - t_start) * 1e3
+        if self.output is not None and self.output.last_send >= t_start:
+            report.latency_ms = (self.output.last_send - t_start) * 1e3
         if self.telemetry is not None:
             self.telemetry.log_tick(self, report)
         return report

@@ -12,8 +12,6 @@ import argparse
 import json
 import logging
 import os
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -21,16 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import ConfigError
+from sitl.process import sitl_process
 
 __all__ = ["main"]
 
 log = logging.getLogger("rov-demo")
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,19 +36,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for demo.rrd, demo.png, demo.json")
     p.add_argument("--no-rerun", action="store_true", help="do not write the Rerun recording")
     return p
-
-
-def _wait_port(port: int, proc: subprocess.Popen, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"rov-sitl exited with status {proc.returncode}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                return
-        except OSError:
-            time.sleep(0.1)   # the emulator is still starting: poll, bounded
-    raise RuntimeError(f"rov-sitl did not listen on 127.0.0.1:{port} within {timeout:g} s")
 
 
 def _plot(path: Path, t: np.ndarray, x: np.ndarray, ref: np.ndarray, err: np.ndarray, title: str) -> None:
@@ -95,21 +75,17 @@ def run(args: argparse.Namespace) -> int:
     if not (args.duration > 0):
         raise ConfigError(f"--duration {args.duration}: must be > 0 s")
     args.out.mkdir(parents=True, exist_ok=True)
-    port = free_port()
-    url = f"tcp:127.0.0.1:{port}"
-    overrides = dict(connect=url, trajectory=args.trajectory, controller_preset=args.preset,
+    overrides = dict(trajectory=args.trajectory, controller_preset=args.preset,
                      use_l1=False if args.no_l1 else None)
-    cfg = load_companion_config("companion.yaml", **overrides)
+    load_companion_config("companion.yaml", **overrides)   # bad config: one line, before starting
     from sitl.disturbances import load_condition
 
     load_condition(args.scenario)      # unknown scenario: one-line error before anything starts
-    sitl_cmd = [sys.executable, "-m", "sitl.cli", "--listen", url, "--scenario", args.scenario,
-                "--quiet", "--duration", f"{args.duration + 60:.0f}"]
-    print(f"rov-demo: starting rov-sitl on {url} (scenario {args.scenario})", flush=True)
-    sitl = subprocess.Popen(sitl_cmd, stdin=subprocess.DEVNULL)
     telemetry = None
-    try:
-        _wait_port(port, sitl)
+    with sitl_process(scenario=args.scenario, duration=args.duration + 60) as (sitl, url):
+        port = int(url.rsplit(":", 1)[1])
+        print(f"rov-demo: rov-sitl on {url} (scenario {args.scenario})", flush=True)
+        cfg = load_companion_config("companion.yaml", connect=url, **overrides)
         if not args.no_rerun:
             from companion.telemetry import RerunTelemetry
 
@@ -193,13 +169,6 @@ def run(args: argparse.Namespace) -> int:
             wrote.append(str(args.out / "demo.rrd"))
         print(f"rov-demo: wrote {', '.join(wrote)}")
         return 0
-    finally:
-        if sitl.poll() is None:
-            sitl.terminate()
-            try:
-                sitl.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                sitl.kill()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,110 @@
+"""``rov-bench loop``: the companion's real-time loop against rov-sitl (own process), real time.
+
+Measures, while the companion is ACTIVE on the sine: tick start lateness against its deadline
+(period jitter), the spread of tick-to-tick intervals, overruns, the tick's own duration, and the
+latency from reading telemetry (start of the tick, when ATTITUDE/LOCAL_POSITION_NED are taken
+from the socket) to the override handed to the socket. Targets (issue 6): zero overruns at
+20 Hz, p99 latency under 5 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+HELP = "real-time loop jitter, overruns and telemetry -> override latency against rov-sitl"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", type=float, default=30.0, help="seconds ACTIVE (default 30)")
+    p.add_argument("--rate", type=float, default=None, help="loop rate, Hz (default: config)")
+    p.add_argument("--preset", default=None, help="controller preset (default: config)")
+    p.add_argument("--scenario", default="current")
+    p.add_argument("--json", type=Path, default=Path("out/bench/loop.json"))
+
+
+def _stats(ms: np.ndarray) -> dict[str, float]:
+    if ms.size == 0:
+        return {"median": float("nan"), "p99": float("nan"), "max": float("nan")}
+    return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
+
+
+def run(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MAVLINK20", "1")
+    from companion.loop import RateLoop
+    from companion.service import Companion
+    from companion.settings import load_companion_config
+    from companion.supervisor import Mode
+    from sitl.process import sitl_process
+    from sitl.testing import MavClient
+
+    overrides = dict(rate_hz=args.rate, controller_preset=args.preset)
+    load_companion_config("companion.yaml", **overrides)
+    with sitl_process(scenario=args.scenario, duration=args.duration + 120) as (_proc, url):
+        cfg = load_companion_config("companion.yaml", connect=url, **overrides)
+        comp = Companion(cfg, engage_now=True)
+        lateness: list[float] = []
+        durations: list[float] = []
+        latency: list[float] = []
+        starts: list[float] = []
+        solve: list[float] = []
+        active_since: list[float] = []
+        with MavClient(int(url.rsplit(":", 1)[1]), source_system=250) as gcs:
+            gcs.wait("HEARTBEAT")
+            gcs.arm()
+            loop: RateLoop
+
+            def tick(now: float) -> None:
+                rep = comp.tick(now)
+                if comp.blocking_work:
+                    comp.blocking_work = False
+                    loop.resync()
+                if rep.mode is Mode.ACTIVE:
+                    if not active_since:
+                        active_since.append(now)
+                        loop.stats.overruns = 0      # count from engagement on
+                        loop.stats.skipped = 0
+                    starts.append(now)
+                    if rep.latency_ms is not None:
+                        latency.append(rep.latency_ms)
+                    durations.append(rep.tick_ms)
+                    if rep.result is not None and rep.result.solved:
+                        solve.append(rep.result.solve_ms)
+                    if now - active_since[0] >= args.duration:
+                        comp.stop_requested = True
+
+            def should_stop() -> bool:
+                return comp.stop_requested and comp.supervisor.mode not in (Mode.ACTIVE, Mode.RELEASING)
+
+            loop = RateLoop(cfg.period, tick, should_stop=should_stop)
+            loop.run(max_seconds=args.duration + 60)
+            comp.shutdown()
+        lat_all = np.array(loop.stats.start_lateness[-len(starts):]) * 1e3 if starts else np.zeros(0)
+    intervals = np.diff(np.array(starts)) * 1e3 if len(starts) > 1 else np.zeros(0)
+    result = {
+        "rate_hz": cfg.rate_hz, "period_ms": cfg.period * 1e3, "preset": comp.controller_cfg.preset,
+        "solver": comp.controller_cfg.nmpc.solver, "active_s": float(starts[-1] - starts[0]) if starts else 0.0,
+        "ticks": len(starts), "overruns": loop.stats.overruns, "skipped": loop.stats.skipped,
+        "start_lateness_ms": _stats(lat_all),
+        "interval_ms": {**_stats(intervals), "std": float(intervals.std()) if intervals.size else float("nan")},
+        "tick_ms": _stats(np.array(durations)),
+        "latency_ms": _stats(np.array(latency)),
+        "solve_ms": _stats(np.array(solve)),
+        "solver_failures": comp.counters.solver_failures,
+        "targets": {"overruns": 0, "latency_p99_ms": 5.0},
+    }
+    print(f"rov-bench loop: {result['ticks']} ticks ACTIVE at {cfg.rate_hz:g} Hz ({result['preset']}, "
+          f"{result['solver']}), overruns {result['overruns']}")
+    for key in ("start_lateness_ms", "interval_ms", "tick_ms", "latency_ms", "solve_ms"):
+        s = result[key]
+        print(f"  {key:18s} median {s['median']:8.3f}  p99 {s['p99']:8.3f}  max {s['max']:8.3f}")
+    ok = result["overruns"] == 0 and result["latency_ms"]["p99"] < 5.0
+    print(f"  targets (0 overruns, p99 latency < 5 ms): {'met' if ok else 'NOT met'}")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=2))
+    print(f"  wrote {args.json}")
+    return 0

@@ -20,6 +20,7 @@ import time
 import numpy as np
 
 from companion.link import PWM_NEUTRAL, Link
+from companion.mixer import ChannelMapper
 from companion.preflight import RCIN_FUNCTION_BASE, VehicleSetup
 
 __all__ = ["PassthroughOutput", "MixerOutput", "NEUTRAL8"]
@@ -139,26 +140,52 @@ class PassthroughOutput:
 
 
 class MixerOutput:
-    """Wrench as ArduSub channels 1-6 (MANUAL mode); motor directions are ArduSub's business."""
+    """Wrench as ArduSub channels 1-6 in MANUAL mode; ArduSub's mixer applies MOT_n_DIRECTION.
+
+    On engage the companion switches the vehicle to MANUAL (where channels 1-6 go straight to
+    the VECTORED_6DOF mixer) and waits for the heartbeat to confirm it; on release it sends
+    neutral sticks and hands the channels back to RC.
+    """
 
     CHANNELS = (1, 2, 3, 4, 5, 6)
+    MANUAL = 19
+    MAV_CMD_DO_SET_MODE = 176
 
-    def __init__(self, link: Link) -> None:
+    def __init__(self, link: Link, mapper: "ChannelMapper", *, mode_timeout: float = 2.0) -> None:
         self.link = link
+        self.mapper = mapper
+        self.mode_timeout = mode_timeout
         self.ready = False
         self.in_passthrough = False
         self.last_pwm: np.ndarray = NEUTRAL8.copy()
+        self.last_channels: dict[int, int] = {c: PWM_NEUTRAL for c in self.CHANNELS}
         self.sent = 0
-        self.last_send = 0.0   # perf_counter() when the last override left
+        self.last_send = 0.0
+        self._deadline = math.inf
+
+    def _vehicle_mode(self) -> int | None:
+        hb = self.link.vehicle_heartbeat
+        return None if hb is None else int(hb.custom_mode)
 
     def begin(self, now: float) -> None:
-        self.ready = True
+        self.ready = False
         self.neutral()
+        if self._vehicle_mode() != self.MANUAL:
+            self.link.command(self.MAV_CMD_DO_SET_MODE, 1, self.MANUAL)
+        self._deadline = now + self.mode_timeout
 
     def engage_step(self, now: float) -> bool | None:
-        return True
+        if self.ready:
+            return True
+        if self._vehicle_mode() == self.MANUAL:
+            self.ready = True
+            log.info("mixer output: vehicle in MANUAL, sending channels 1-6")
+            return True
+        self.neutral()
+        return False if now > self._deadline else None
 
     def send_channels(self, channels: dict[int, int]) -> None:
+        self.last_channels = dict(channels)
         self.link.send_motor_pwm(channels)
         self.sent += 1
         self.last_send = time.perf_counter()
@@ -166,8 +193,11 @@ class MixerOutput:
     def neutral(self) -> None:
         self.send_channels({c: PWM_NEUTRAL for c in self.CHANNELS})
 
-    def command(self, pwm: np.ndarray) -> None:  # pragma: no cover - mixer sends channels instead
-        raise TypeError("MixerOutput takes channel values: use send_channels")
+    def command_wrench(self, wrench: np.ndarray) -> None:
+        if not self.ready:
+            self.neutral()
+            return
+        self.send_channels(self.mapper.channels(wrench))
 
     def begin_release(self, now: float) -> None:
         self.ready = False

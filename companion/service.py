@@ -22,6 +22,7 @@ from companion.control import (ControlResult, ControllerConfig, TrackingControll
 from companion.config import ConfigError
 from companion.link import Link
 from companion.model import load_vehicle
+from companion.mixer import ChannelMapper
 from companion.output import NEUTRAL8, MixerOutput, PassthroughOutput
 from companion.preflight import PARAMS_TO_READ, PreflightError, VehicleSetup, check_vehicle
 from companion.settings import CompanionConfig, build_reference
@@ -105,6 +106,7 @@ class Companion:
         self._releasing = False
         self.reference: Any = None
         self._failed_solves = 0
+        self._mission_started = False
         self.blocking_work = False   # set by a tick that did blocking setup (preflight)
 
     # -- vehicle status from the heartbeat --------------------------------------------------
@@ -192,7 +194,8 @@ class Companion:
             self.output = PassthroughOutput(self.link, setup, neutral_ticks=self.cfg.neutral_ticks,
                                             param_timeout=self.cfg.param_timeout)
         else:
-            self.output = MixerOutput(self.link)
+            self.output = MixerOutput(self.link, ChannelMapper(self.thrusters.with_directions(dirs)),
+                                      mode_timeout=self.cfg.param_timeout)
         if self.controller is None:
             # built once (CasADi setup takes a while); the reference is placed at engage time
             self.controller = TrackingController(self.vehicle, self.controller_cfg,
@@ -212,8 +215,14 @@ class Companion:
                     return True
                 self._engage_latched = True     # absent this tick, present from the next
                 return False
-            return self._engage_used and mode is Mode.ACTIVE and vm == self._engaged_mode
-        return vm == self.cfg.engage_mode
+            active_modes = {self._engaged_mode}
+        else:
+            if mode is not Mode.ACTIVE:
+                return vm == self.cfg.engage_mode
+            active_modes = {self.cfg.engage_mode}
+        if isinstance(self.output, MixerOutput):
+            active_modes.add(MixerOutput.MANUAL)   # the companion itself switched to MANUAL
+        return self._engage_used and mode is Mode.ACTIVE and vm in active_modes
 
     def _limits(self, x: np.ndarray, active: bool) -> tuple[bool, str]:
         z = x[2]
@@ -304,20 +313,26 @@ class Companion:
         return report
 
     def _engage(self, now: float, x: np.ndarray) -> None:
+        """Engage: ask the output for control; the mission starts once the output is ready."""
         self._engaged_mode = self.vehicle_mode
         self._engage_used = True
-        self._origin = x[:3].copy()
-        self._t0 = now
         self._controller_ok = True
         self._failed_solves = 0
+        self._mission_started = False
+        assert self.output is not None
+        self.output.begin(now)
+
+    def _start_mission(self, now: float, x: np.ndarray) -> None:
+        """Place the reference at the current pose (relative missions) and reset the controller."""
+        self._origin = x[:3].copy()
+        self._t0 = now
+        self._mission_started = True
         reference = build_reference(self.cfg, self._origin)
         self.reference = reference
         assert self.controller is not None
         self.controller.trajectory = reference
         self.controller.reset(x)
-        assert self.output is not None
-        self.output.begin(now)
-        log.info("engaged at %s: %s trajectory (%s), controller %s%s", np.round(x[:3], 2),
+        log.info("mission started at %s: %s trajectory (%s), controller %s%s", np.round(x[:3], 2),
                  self.cfg.trajectory, self.cfg.placement, self.cfg.controller_preset,
                  " + L1" if self.cfg.use_l1 else "")
 
@@ -338,7 +353,9 @@ class Companion:
             report.pwm = NEUTRAL8.copy()
             return report
         if ready is False:
-            return self._fail(now, x, report, "SERVO functions not confirmed in time")
+            return self._fail(now, x, report, "output not confirmed in time (SERVO functions / MANUAL mode)")
+        if not self._mission_started:
+            self._start_mission(now, x)
         t = now - self._t0
         report.x_ref = self.reference.state(t)[0]
         try:
@@ -363,11 +380,8 @@ class Companion:
             self.counters.nonfinite += 1
             return self._fail(now, x, report, "non-finite wrench")
         if isinstance(self.output, MixerOutput):
-            from companion.mixer import wrench_to_channels
-
-            channels = wrench_to_channels(result.tau, self.allocator.wrench_limits())
-            self.output.send_channels(channels)
-            report.pwm = None
+            self.output.command_wrench(result.tau)
+            report.pwm = None      # ArduSub's mixer turns the channels into PWM
             return report
         pwm, _ = self.allocator.wrench_to_pwm(result.tau)
         if not np.all(np.isfinite(pwm)):

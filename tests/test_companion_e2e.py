@@ -224,3 +224,21 @@ def test_preflight_refuses_with_one_line_fix():
             f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
         msg = str(info.value)
         assert "set RC_OVERRIDE_TIME = 1" in msg and "\n" not in msg
+
+
+def test_mixer_output_tracks_and_releases():
+    """output: mixer: the wrench as ArduSub channels 1-6 in MANUAL; SERVO functions untouched."""
+    with flight(output="mixer") as f:
+        f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
+        f.gcs.arm()
+        f.gcs.set_mode(GUIDED)
+        f.run_until(lambda r: r.mode is Mode.ACTIVE and f.companion.output.ready, 3.0)
+        assert f.emu.snapshot().mode == MANUAL      # the companion switched to MANUAL
+        assert f.servo_functions() == MOTORS
+        f.step(int(8 / f.period))
+        assert f.companion.supervisor.mode is Mode.ACTIVE
+        assert f.position_errors().mean() < 0.3
+        assert not all_neutral(f.thruster_pwm[-1])
+        f.gcs.set_mode(2)                            # pilot selects ALT_HOLD: takes over
+        f.run_until(lambda r: r.mode is Mode.STANDBY, 2.0)
+        assert f.companion.supervisor.release_cause == "pilot mode change"

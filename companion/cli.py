@@ -37,6 +37,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", default=None,
                    help="pymavlink connection string (BlueOS: tcp:127.0.0.1:5777, rov-sitl: tcp:127.0.0.1:5760)")
     p.add_argument("--source-system", type=int, default=None, help="MAVLink system id to send as (default 255)")
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing key file (mode 600; overrides link.signing_key): sign what "
+                        "is sent, refuse unsigned or wrongly signed vehicle frames")
     p.add_argument("-v", "--verbose", action="store_true")
 
 
@@ -65,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load(args: argparse.Namespace):
-    overrides: dict[str, Any] = dict(connect=args.connect, source_system=args.source_system)
+    overrides: dict[str, Any] = dict(connect=args.connect, source_system=args.source_system,
+                                     signing_key=getattr(args, "signing_key", None))
     for key, attr in (("trajectory", "trajectory"), ("controller_preset", "preset"), ("output", "output")):
         if getattr(args, attr, None) is not None:
             overrides[key] = getattr(args, attr)
@@ -92,6 +96,10 @@ def run_service(args: argparse.Namespace) -> int:
 
     cfg = _load(args)
     companion = Companion(cfg, engage_now=args.engage_now, telemetry=_telemetry(args.rerun))
+    if cfg.signing_key is not None and companion.link.signing_key is None:
+        from companion.signing import load_key
+
+        companion.link.signing_key = load_key(cfg.signing_key)
     notifier = Notifier()
     stop = {"signal": None}
 
@@ -148,7 +156,9 @@ def run_service(args: argparse.Namespace) -> int:
     print(f"rov-companion: {st.ticks} ticks, {st.overruns} overruns, tick median "
           f"{np.median(durations):.2f} ms p99 {np.percentile(durations, 99):.2f} ms, "
           f"solver failures {companion.counters.solver_failures}, telemetry rejected "
-          f"{companion.estimator.rejected}, releases {companion.counters.releases}", file=sys.stderr)
+          f"{companion.estimator.rejected}, releases {companion.counters.releases}, link bad frames "
+          f"{companion.link.bad_frames} foreign {companion.link.foreign} refused by signing "
+          f"(unsigned, bad signature) {companion.link.refused}", file=sys.stderr)
     return 0
 
 
@@ -156,7 +166,7 @@ def restore_vehicle(args: argparse.Namespace) -> int:
     """Neutral on channels 9-16, then SERVO1..8_FUNCTION from RCIN9..16 back to Motor1..8."""
     cfg = _load(args)
     link = Link(cfg.connect, source_system=cfg.source_system, target_system=cfg.target_system,
-                target_component=cfg.target_component)
+                target_component=cfg.target_component, signing_key=cfg.signing_key)
     link.open()
     try:
         if not link.wait(lambda: link.vehicle_heartbeat is not None, args.timeout):

@@ -19,6 +19,9 @@ os.environ.setdefault("MAVLINK20", "1")   # must precede the pymavlink import: M
 
 from pymavlink import mavutil  # noqa: E402
 
+from companion.signing import (SigningKey, apply_signing, describe, load_key,  # noqa: E402
+                               refresh_timestamp, refused_counts)
+
 __all__ = ["Link", "LinkError", "parse_endpoint", "PWM_MIN", "PWM_MAX", "PWM_NEUTRAL",
            "CHAN_IGNORE_HIGH", "CHAN_RELEASE_HIGH"]
 
@@ -62,7 +65,8 @@ class Link:
 
     def __init__(self, url: str, *, source_system: int = 255, source_component: int = 191,
                  target_system: int = 1, target_component: int = 1,
-                 heartbeat_period: float = 1.0, clock: Callable[[], float] = time.monotonic) -> None:
+                 heartbeat_period: float = 1.0, clock: Callable[[], float] = time.monotonic,
+                 signing_key: SigningKey | str | os.PathLike[str] | None = None) -> None:
         self.url = parse_endpoint(url)
         if not 1 <= source_system <= 255:
             raise LinkError(f"--source-system {source_system}: must be in [1, 255]")
@@ -80,6 +84,11 @@ class Link:
         self.bad_frames = 0
         self.foreign = 0
         self.received = 0
+        # MAVLink 2 signing (companion.signing): a key file or a loaded key; None = off
+        self.signing_key: SigningKey | None = (
+            None if signing_key is None else
+            signing_key if isinstance(signing_key, SigningKey) else load_key(signing_key))
+        self._refused_before = (0, 0)     # refused by signing on connections now closed
 
     # -- connection ------------------------------------------------------------------------
     def open(self) -> None:
@@ -98,13 +107,25 @@ class Link:
         self.conn.WIRE_PROTOCOL_VERSION = "2.0"
         if hasattr(self.conn, "mav") and hasattr(self.conn.mav, "WIRE_PROTOCOL_VERSION"):
             self.conn.mav.WIRE_PROTOCOL_VERSION = "2.0"
+        if self.signing_key is not None:
+            apply_signing(self.conn.mav, self.signing_key)
         self._last_hb_sent = -math.inf
         self.last_vehicle_heartbeat = -math.inf
-        log.info("link: opened %s as system %d component %d", self.url, self.source_system,
-                 self.source_component)
+        log.info("link: opened %s as system %d component %d, signing %s", self.url,
+                 self.source_system, self.source_component, describe(self.signing_key))
+
+    @property
+    def refused(self) -> tuple[int, int]:
+        """Frames refused by signing so far: (unsigned, wrongly signed or replayed)."""
+        u, b = self._refused_before
+        if self.conn is not None and self.signing_key is not None:
+            cu, cb = refused_counts(self.conn.mav)
+            u, b = u + cu, b + cb
+        return u, b
 
     def close(self) -> None:
         if self.conn is not None:
+            self._refused_before = self.refused
             try:
                 self.conn.close()
             except Exception:  # closing a dead socket must not mask the original problem
@@ -139,10 +160,12 @@ class Link:
                 break
             mtype = msg.get_type()
             if mtype == "BAD_DATA":
-                self.bad_frames += 1
+                if not str(getattr(msg, "reason", "")).startswith("Invalid signature"):
+                    self.bad_frames += 1     # refused by signing: counted in ``refused``
                 continue
-            if msg.get_srcSystem() != self.target_system:
-                self.foreign += 1
+            if msg.get_srcSystem() != self.target_system or (
+                    self.target_component and msg.get_srcComponent() != self.target_component):
+                self.foreign += 1            # another system, or another component of it
                 continue
             self.received += 1
             if mtype == "HEARTBEAT" and msg.get_srcComponent() == self.target_component:
@@ -172,6 +195,8 @@ class Link:
         now = self.clock() if now is None else now
         if now - self._last_hb_sent >= self.heartbeat_period:
             self._last_hb_sent = now
+            if self.signing_key is not None and self.conn is not None:
+                refresh_timestamp(self.conn.mav)
             self._send("heartbeat_send", mavutil.mavlink.MAV_TYPE_GCS,
                        mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavutil.mavlink.MAV_STATE_ACTIVE)
 

@@ -50,6 +50,7 @@ class CompanionConfig:
     controller_preset: str = "tracking"
     use_l1: bool = True
     max_failed_solves: int = 3
+    signing_key: str | None = None       # MAVLink 2 signing key file (companion.signing); None = off
 
     @property
     def period(self) -> float:
@@ -66,6 +67,7 @@ def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **ove
     out, eng, lim = root.section("output"), root.section("engage"), root.section("limits")
     mis, ctl = root.section("mission"), root.section("controller")
     link.only(["connect", "source_system", "source_component", "target_system", "target_component",
+               "signing_key",
                "heartbeat_timeout", "reconnect_period"])
     tel.only(["attitude_hz", "position_hz", "servo_hz", "stale_after"])
     loop.only(["rate_hz"])
@@ -109,6 +111,8 @@ def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **ove
         controller_file=ctl.string("file", "controller.yaml"),
         controller_preset=ctl.string("preset", "tracking"), use_l1=ctl.boolean("l1", True),
         max_failed_solves=ctl.integer("max_failed_solves", 0, 20, 3),
+        signing_key=(None if link.data.get("signing_key") is None
+                     else link.string("signing_key")),
     )
     for key, value in overrides.items():
         if value is None:

@@ -9,6 +9,7 @@ link:
   target_component: 1
   heartbeat_timeout: 2.0        # s without a vehicle HEARTBEAT (sent at 1 Hz [8]) = link lost
   reconnect_period: 2.0         # s between reconnect attempts
+  signing_key: null             # MAVLink 2 signing key file (mode 600), e.g. /etc/rov-companion/signing.key; null = off
 telemetry:
   attitude_hz: 50               # ATTITUDE rate requested with SET_MESSAGE_INTERVAL [6]
   position_hz: 50               # LOCAL_POSITION_NED rate requested [6]

@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds between status lines (default 5)")
     p.add_argument("--duration", type=float, default=0.0, metavar="S",
                    help="stop after S wall-clock seconds (default: run until Ctrl-C)")
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing: refuse unsigned or wrongly signed input, sign output "
+                        "(key file: 64 hex digits or a passphrase, mode 600)")
     p.add_argument("--quiet", action="store_true", help="only warnings and errors")
     return p
 
@@ -80,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         emu = Emulator(config=args.config, listen=args.listen, gcs=args.gcs,
                        scenario=args.scenario, speed=args.speed, lockstep=args.lockstep,
                        params_file=args.params, profile=args.profile, seed=args.seed,
-                       params=dict(args.param))
+                       params=dict(args.param), signing_key=args.signing_key)
         emu.start()
     except ConfigError as exc:
         print(f"rov-sitl: error: {exc}", file=sys.stderr)

@@ -42,6 +42,7 @@ import numpy as np
 
 from companion.allocation import pwm_to_wrench
 from companion.config import ConfigError, read_yaml
+from companion.signing import SigningKey, load_key
 from companion.model import load_vehicle
 from companion.thrusters import ThrusterConfig, load_thrusters
 from sitl.ardusub import (MAV_RESULT, MODES, N_RC, ArduSub, RcInputConfig, StandinGains)
@@ -246,7 +247,8 @@ class Emulator:
                  seed: int = 0, params: Mapping[str, float] | None = None,
                  physical_directions: Sequence[int] | None = None,
                  failed_thrusters: Sequence[int] | None = None,
-                 x0: Sequence[float] | None = None) -> None:
+                 x0: Sequence[float] | None = None,
+                 signing_key: "SigningKey | str | os.PathLike[str] | None" = None) -> None:
         cfg = config if isinstance(config, SitlConfig) else load_sitl_config(config or "sitl.yaml")
         self.cfg = cfg
         if not (math.isfinite(speed) and 0.01 <= speed <= 1000.0):
@@ -294,6 +296,9 @@ class Emulator:
         self._group_of = dict(cfg.streams)
         self.server = Server(eps, gcs_ep, cfg.net, self.sub.sysid, self._make_scheduler)
         self.server.on_connect = self._greet
+        if signing_key is not None:     # MAVLink 2 signing: unsigned / wrongly signed input refused
+            self.server.signing_key = signing_key if isinstance(signing_key, SigningKey) \
+                else load_key(signing_key)
         # threading
         self._lock = threading.RLock()
         self._cv = threading.Condition(self._lock)
@@ -349,6 +354,12 @@ class Emulator:
     @property
     def urls(self) -> list[str]:
         return [link.url for link in self.server.links]
+
+    @property
+    def signing_refused(self) -> dict[str, int]:
+        """Frames refused by MAVLink 2 signing: {"unsigned": n, "bad_signature": n}."""
+        with self._lock:
+            return dict(self.server.refused)
 
     def start(self) -> "Emulator":
         """Open the endpoints and start the simulation thread (ConfigError if a port is taken)."""

@@ -33,6 +33,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 from companion.config import ConfigError  # noqa: E402
+from companion.signing import RADIO_STATUS_ID, SigningKey, apply_signing, refused_counts  # noqa: E402
 
 __all__ = ["Endpoint", "parse_endpoint", "StreamScheduler", "Peer", "Link", "Server",
            "RealTimePacer", "NetConfig", "mavlink2"]
@@ -152,15 +153,22 @@ class Peer:
 
     def __init__(self, link: "Link", name: str, srcsys: int, cfg: NetConfig, *,
                  sock: socket.socket | None = None, udp: socket.socket | None = None,
-                 addr: Any = None) -> None:
+                 addr: Any = None, signing_key: SigningKey | None = None,
+                 refused: dict[str, int] | None = None) -> None:
         self.link = link
         self.name = name
         self.cfg = cfg
         self.sock = sock
         self.udp = udp
         self.addr = addr
+        # MAVLink 2 signing: refuse unsigned (but the radio's RADIO_STATUS) and wrongly signed
+        # frames, sign what we send; refusals are added to ``refused`` (the server's totals)
+        self.signing_key = signing_key
+        self.refused = refused if refused is not None else {"unsigned": 0, "bad_signature": 0}
         self.rx = self._parser()
         self.tx = mavlink2.MAVLink(self, srcSystem=srcsys, srcComponent=1)
+        if signing_key is not None:
+            apply_signing(self.tx, signing_key)
         self.out = bytearray()
         self.param_queue: deque[int] = deque()
         self.last_rx_wall = time.monotonic()
@@ -170,11 +178,19 @@ class Peer:
         self.sysids: set[int] = set()
         self.closed = False
 
-    @staticmethod
-    def _parser() -> Any:
+    def _parser(self) -> Any:
         p = mavlink2.MAVLink(None)
         p.robust_parsing = True
+        if self.signing_key is not None:
+            apply_signing(p, self.signing_key, sign_outgoing=False, accept_unsigned=[RADIO_STATUS_ID])
         return p
+
+    def _count_refused(self, before: tuple[int, int]) -> None:
+        if self.signing_key is None:
+            return
+        u, b = refused_counts(self.rx)
+        self.refused["unsigned"] += u - before[0]
+        self.refused["bad_signature"] += b - before[1]
 
     # pymavlink calls write() with each packed frame
     def write(self, buf: bytes) -> None:
@@ -200,18 +216,22 @@ class Peer:
     def feed(self, data: bytes) -> list[Any]:
         """Decode bytes; returns good messages, counts bad ones. Never raises."""
         self.last_rx_wall = time.monotonic()
+        before = refused_counts(self.rx) if self.signing_key is not None else (0, 0)
         try:
             msgs = self.rx.parse_buffer(data) or []
         except Exception as exc:
             log.debug("%s: parser error %s; parser reset", self.name, exc)
+            self._count_refused(before)
             self.rx = self._parser()
             self.bad += 1
             return []
+        self._count_refused(before)
         good = []
         for m in msgs:
             t = m.get_type()
             if t == "BAD_DATA" or t.startswith("UNKNOWN"):
-                self.bad += 1
+                if not str(getattr(m, "reason", "")).startswith("Invalid signature"):
+                    self.bad += 1          # refused by signing: counted in ``refused``
                 continue
             self.received += 1
             self.sysids.add(m.get_srcSystem())
@@ -276,6 +296,8 @@ class Server:
             eps.append(gcs)
         self.cfg = cfg
         self.srcsys = srcsys
+        self.signing_key: SigningKey | None = None    # set before open(): MAVLink 2 signing
+        self.refused = {"unsigned": 0, "bad_signature": 0}
         self.links = [Link(i, ep, make_scheduler(i)) for i, ep in enumerate(eps)]
         self.sel = selectors.DefaultSelector()
         self._wake_r, self._wake_w = socket.socketpair()
@@ -306,7 +328,8 @@ class Server:
                     s.bind((local, 0))
                     addr = socket.getaddrinfo(ep.host, ep.port, socket.AF_INET,
                                               socket.SOCK_DGRAM)[0][4]
-                    peer = Peer(link, f"gcs {ep.url}", self.srcsys, self.cfg, udp=s, addr=addr)
+                    peer = Peer(link, f"gcs {ep.url}", self.srcsys, self.cfg, udp=s, addr=addr,
+                                **self._signing())
                     link.peers.append(peer)
             except (OSError, socket.gaierror) as exc:
                 self.close()
@@ -352,6 +375,9 @@ class Server:
             pass
 
     # -- clients ---------------------------------------------------------------------------------
+    def _signing(self) -> dict[str, Any]:
+        return {"signing_key": self.signing_key, "refused": self.refused}
+
     def peers(self) -> list[Peer]:
         return [p for link in self.links for p in link.peers]
 
@@ -387,7 +413,8 @@ class Server:
                 s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             except OSError:
                 pass
-            peer = Peer(link, f"tcp {addr[0]}:{addr[1]}", self.srcsys, self.cfg, sock=s)
+            peer = Peer(link, f"tcp {addr[0]}:{addr[1]}", self.srcsys, self.cfg, sock=s,
+                        **self._signing())
             link.peers.append(peer)
             self.sel.register(s, selectors.EVENT_READ, ("peer", peer))
             log.info("client %s connected to %s", peer.name, link.url)
@@ -417,7 +444,7 @@ class Server:
                     if len(link.peers) >= self.cfg.max_clients:
                         continue
                     peer = Peer(link, f"udp {addr[0]}:{addr[1]}", self.srcsys, self.cfg,
-                                udp=link.sock, addr=addr)
+                                udp=link.sock, addr=addr, **self._signing())
                     link.peers.append(peer)
                     log.info("client %s on %s", peer.name, link.url)
                     if self.on_connect:

@@ -96,10 +96,6 @@ def run_service(args: argparse.Namespace) -> int:
 
     cfg = _load(args)
     companion = Companion(cfg, engage_now=args.engage_now, telemetry=_telemetry(args.rerun))
-    if cfg.signing_key is not None and companion.link.signing_key is None:
-        from companion.signing import load_key
-
-        companion.link.signing_key = load_key(cfg.signing_key)
     notifier = Notifier()
     stop = {"signal": None}
 

@@ -86,7 +86,8 @@ class Companion:
                                       cfg.period)
         self.link = Link(cfg.connect, source_system=cfg.source_system,
                          source_component=cfg.source_component, target_system=cfg.target_system,
-                         target_component=cfg.target_component, clock=clock)
+                         target_component=cfg.target_component, clock=clock,
+                         signing_key=cfg.signing_key)
         self.estimator = StateEstimator()
         self.supervisor = Supervisor()
         self.counters = Counters()

@@ -29,12 +29,12 @@ import numpy as np
 
 from companion.config import ConfigError, read_yaml
 from companion.l1 import L1Adaptive, L1Config, parse_l1_config
-from companion.model import NU, NX, Vehicle, inverse_dynamics
-from companion.nmpc import NMPC, NMPCConfig, parse_nmpc_config
+from companion.model import NU, NX, Vehicle, inverse_dynamics, load_vehicle
+from companion.nmpc import NMPC, OCP, NMPCConfig, RtiBackend, parse_nmpc_config
 from companion.reference import Trajectory
 
 __all__ = ["ControllerConfig", "ControlResult", "TrackingController", "load_controller_config",
-           "preset_names", "CONTROLLER_FILE"]
+           "preset_names", "build_controller_code", "CONTROLLER_FILE"]
 
 CONTROLLER_FILE = "controller.yaml"
 
@@ -103,8 +103,9 @@ class TrackingController:
         self.nmpc = NMPC(vehicle, config.nmpc)
         self.tau_max = np.array(config.nmpc.tau_max)
         self.l1 = L1Adaptive(vehicle, config.l1, config.control_dt, self.tau_max)
-        self._tau_id = inverse_dynamics(vehicle)
+        self._tau_id = inverse_dynamics(vehicle).map(config.nmpc.N)
         self._node_offsets = config.nmpc.dt * np.arange(config.nmpc.N + 1)
+        self._zeros_vc = np.zeros((3, config.nmpc.N))
         self.reset(np.concatenate([trajectory.eta0, np.zeros(6)]))
 
     def reset(self, x0: np.ndarray) -> None:
@@ -120,8 +121,7 @@ class TrackingController:
         x_ref, nu_dot = self.trajectory.state(t + self._node_offsets)
         N = self.config.nmpc.N
         if self.config.nmpc.input_cost == "feedforward":
-            tau_ref = np.array(self._tau_id.map(N)(x_ref[:N].T, nu_dot[:N].T,
-                                                   np.zeros((3, N)))).T
+            tau_ref = np.array(self._tau_id(x_ref[:N].T, nu_dot[:N].T, self._zeros_vc)).T
         else:
             tau_ref = np.zeros((N, NU))
         return x_ref, tau_ref
@@ -157,3 +157,19 @@ class TrackingController:
             self.l1.propagate(x, tau)
         return ControlResult(tau, self.tau_b.copy(), tau_l1, sigma_hat, ok,
                              self._status, solve_ms, solved)
+
+
+def build_controller_code(cfg) -> dict:
+    """Generate and compile the NMPC code of a service config ahead of time (cached on disk).
+
+    ``cfg`` names the vehicle file and the controller file and preset (``vehicle``,
+    ``controller_file``, ``controller_preset``), as :class:`companion.settings.CompanionConfig`
+    does; the companion later finds the same code in the cache. Returns the build info
+    (compiled, cached, compile_s, path); a preset on the full solver has nothing to compile.
+    """
+    ctrl = load_controller_config(cfg.controller_file, cfg.controller_preset)
+    if ctrl.nmpc.solver != "rti":
+        return {"solver": ctrl.nmpc.solver, "compiled": False, "cached": False,
+                "compile_s": 0.0, "path": "", "note": "nothing to compile for this solver"}
+    backend = RtiBackend(OCP(load_vehicle(cfg.vehicle), ctrl.nmpc))
+    return {"solver": "rti", **backend.build_info}

@@ -30,8 +30,10 @@ Optimal control problem at each solve, with nodes ``k = 0..N`` spaced ``dt`` apa
 
 The solver sits behind :class:`NMPC`, which owns the warm start (the last plan shifted by the
 time since it was computed) and the bookkeeping; a backend only solves one OCP. ``solver:
-ipopt`` (:class:`IpoptBackend`) is the full-convergence reference; a real-time-iteration backend
-(issue 7) registers in :data:`BACKENDS` under its own name with the same two methods.
+ipopt`` (:class:`IpoptBackend`) is the full-convergence reference; ``solver: rti``
+(:class:`RtiBackend`) is the fast path: real-time iteration, one Gauss-Newton QP per interval
+solved by HPIPM, with the linearisation and QP data generated as C, compiled with the system
+compiler and cached on disk (:func:`compiled`). Backends are looked up in :data:`BACKENDS`.
 
 A solve that fails, does not converge or returns non-finite numbers comes back with
 ``ok=False``: its tau is not to be applied (see :meth:`NMPC.fallback`).
@@ -39,9 +41,16 @@ A solve that fails, does not converge or returns non-finite numbers comes back w
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import math
+import os
+import shutil
+import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import casadi as ca
@@ -51,8 +60,11 @@ import scipy.linalg
 from companion.config import Section
 from companion.model import NU, NX, Vehicle, rk4
 
-__all__ = ["NMPCConfig", "NMPCResult", "NMPC", "OCP", "IpoptBackend", "BACKENDS",
-           "parse_nmpc_config", "riccati_terminal"]
+__all__ = ["NMPCConfig", "NMPCResult", "NMPC", "OCP", "IpoptBackend", "RtiBackend", "BACKENDS",
+           "parse_nmpc_config", "riccati_terminal", "shooting_step", "compiled", "cache_dir",
+           "STATE_NAMES"]
+
+log = logging.getLogger(__name__)
 
 NETA = 6  #: pose size
 STATE_NAMES = ["x", "y", "z", "phi", "theta", "psi", "u", "v", "w", "p", "q", "r"]
@@ -81,6 +93,7 @@ class NMPCConfig:
     max_iter: int = 100
     tol: float = 1e-6
     max_cpu_time: float = 1.0
+    sqp_iterations: int = 1                     # rti: QPs per warm tick (1 = real-time iteration)
 
     @property
     def R(self) -> np.ndarray:
@@ -106,7 +119,7 @@ def parse_nmpc_config(sec: Section, solvers: list[str] | None = None) -> NMPCCon
     solvers = solvers or list(BACKENDS)
     sec.only(["solver", "N", "dt", "substeps", "Q1", "Q2", "input_weight_units", "input_cost", "terminal",
               "terminal_scale", "tau_max", "delta_tau", "Rd", "dtau_max", "state_bounds",
-              "max_iter", "tol", "max_cpu_time"])
+              "max_iter", "tol", "max_cpu_time", "sqp_iterations"])
     state_lo = state_hi = None
     if sec.has("state_bounds") and sec.data["state_bounds"] is not None:
         sb = sec.section("state_bounds")
@@ -122,6 +135,8 @@ def parse_nmpc_config(sec: Section, solvers: list[str] | None = None) -> NMPCCon
     dtau_max = None
     if sec.has("dtau_max") and sec.data["dtau_max"] is not None:
         dtau_max = tuple(sec.vector("dtau_max", NU, 1e-6, 1e4))
+    if sec.data.get("solver") == "rti" and sec.data.get("delta_tau"):
+        raise sec.fail("delta_tau", "= true: not supported by solver rti (use solver ipopt)")
     return NMPCConfig(
         solver=sec.choice("solver", solvers, "ipopt"),
         N=sec.integer("N", 1, 200),
@@ -142,6 +157,7 @@ def parse_nmpc_config(sec: Section, solvers: list[str] | None = None) -> NMPCCon
         max_iter=sec.integer("max_iter", 1, 10000, 100),
         tol=sec.number("tol", 0.0, 1.0, 1e-6, lo_open=True),
         max_cpu_time=sec.number("max_cpu_time", 0.0, 60.0, 1.0, lo_open=True),
+        sqp_iterations=sec.integer("sqp_iterations", 1, 100, 1),
     )
 
 
@@ -316,8 +332,186 @@ class IpoptBackend:
             iterations=int(st.get("iter_count", 0)), cost=float(sol["f"]))
 
 
-#: solver name in config -> backend class (issue 7 adds "rti")
-BACKENDS: dict[str, Callable[[OCP], object]] = {"ipopt": IpoptBackend}
+# ---------------------------------------------------------------------------------------------
+# Compiled CasADi functions, cached on disk
+# ---------------------------------------------------------------------------------------------
+_warned_no_compiler = False
+
+
+def cache_dir() -> Path:
+    """Where compiled controller code lives: ``$ROV_CACHE_DIR`` or ``~/.cache/rov-companion``."""
+    env = os.environ.get("ROV_CACHE_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "rov-companion"
+
+
+def compiled(fn: ca.Function, *, flags: tuple[str, ...] = ("-O1",),
+             compiler: str | None = None) -> tuple[ca.Function, dict]:
+    """``fn`` as C compiled with the system compiler, cached under a key of its serialised
+    graph (model + config), the CasADi version and the flags; reused on later starts.
+
+    With no compiler (or a failed compile) the interpreted ``fn`` is returned and one warning
+    logged. Returns (function, info) with info = {"compiled", "cached", "compile_s", "path"}.
+    """
+    global _warned_no_compiler
+    cc = compiler or os.environ.get("CC") or "gcc"
+    key = hashlib.sha256("\n".join([fn.serialize(), ca.__version__, cc, " ".join(flags)])
+                         .encode()).hexdigest()[:20]
+    d = cache_dir()
+    so = d / f"{fn.name()}_{key}.so"
+    info = {"compiled": False, "cached": False, "compile_s": 0.0, "path": str(so)}
+    if so.exists():
+        info.update(compiled=True, cached=True)
+        return ca.external(fn.name(), str(so)), info
+    if shutil.which(cc) is None:
+        if not _warned_no_compiler:
+            log.warning("no C compiler %r found: NMPC runs interpreted (slower)", cc)
+            _warned_no_compiler = True
+        return fn, info
+    t0 = time.perf_counter()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=d) as tmp:
+            src = f"{fn.name()}_{key}.c"
+            cg = ca.CodeGenerator(src, {"with_header": False})
+            cg.add(fn)
+            cg.generate(tmp + os.sep)
+            out = Path(tmp) / so.name
+            subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", str(out), str(Path(tmp) / src),
+                            "-lm"], check=True, capture_output=True, text=True)
+            os.replace(out, so)  # atomic: a concurrent start sees all or nothing
+    except (OSError, subprocess.CalledProcessError) as exc:
+        msg = getattr(exc, "stderr", "") or str(exc)
+        log.warning("compiling %s failed, running interpreted: %s", fn.name(),
+                    msg.strip().splitlines()[-1] if msg.strip() else exc)
+        return fn, info
+    info.update(compiled=True, compile_s=time.perf_counter() - t0)
+    return ca.external(fn.name(), str(so)), info
+
+
+class RtiBackend:
+    """Real-time iteration: Gauss-Newton SQP steps, each one structured QP solved by HPIPM.
+
+    The cost is already quadratic, so the Gauss-Newton Hessian is the cost's own (constant)
+    Hessian; only the dynamics are linearised, at the warm start (the previous plan shifted):
+    ``x_{k+1} = F(xb_k, ub_k) + A_k (x_k - xb_k) + B_k (u_k - ub_k)``. The QP is posed in the
+    absolute variables ``z = [x_0 u_0 x_1 ... u_{N-1} x_N]`` (HPIPM's stage order), with the
+    box on tau and the state bounds as simple bounds. A warm tick runs ``sqp_iterations``
+    QPs (1: real-time iteration); a cold start iterates up to ``max_iter`` QPs until the step
+    is below ``tol``; both stop at the ``max_cpu_time`` budget. A QP that HPIPM does not
+    solve is reported not ok (the caller applies the shifted previous plan).
+
+    The linearisation and QP data are one CasADi function, compiled with the system C compiler
+    and cached on disk (:func:`compiled`); without a compiler it runs interpreted.
+    """
+
+    name = "rti"
+
+    def __init__(self, ocp: OCP, *, compile: bool = True) -> None:
+        cfg = ocp.cfg
+        if cfg.delta_tau:
+            raise ValueError("solver rti does not support delta_tau (it couples stages); "
+                             "use solver ipopt")
+        self.ocp = ocp
+        N = ocp.N
+        nxu = NX + NU
+        self.nz = nz = (N + 1) * NX + N * NU
+        # z <-> w index maps
+        ix = np.array([k * nxu + np.arange(NX) for k in range(N + 1)])    # (N+1, NX)
+        iu = np.array([k * nxu + NX + np.arange(NU) for k in range(N)])   # (N, NU)
+        self._z_of_w = np.concatenate([ix.ravel(), iu.ravel()])           # w[i] = z[_z_of_w[i]]
+        self._ix0 = ix[0]
+
+        F = ocp.F.expand() if isinstance(ocp.F, ca.Function) else ocp.F
+        xs, us = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+        xn = F(xs, us, ca.DM.zeros(3))
+        lin = ca.Function("rti_lin", [xs, us], [xn, ca.jacobian(xn, xs), ca.jacobian(xn, us)])
+        Xb, Ub = ca.MX.sym("Xb", NX, N + 1), ca.MX.sym("Ub", NU, N)
+        XR, UR = ca.MX.sym("XR", NX, N + 1), ca.MX.sym("UR", NU, N)
+        Fk, Ak, Bk = lin.map(N)(Xb[:, :N], Ub)
+        rows, rhs = [], []
+        for k in range(N):
+            A_, B_ = Ak[:, k * NX:(k + 1) * NX], Bk[:, k * NU:(k + 1) * NU]
+            parts = [ca.MX(NX, k * nxu)] if k else []
+            parts += [A_, B_, -ca.MX.eye(NX)]
+            right = nz - k * nxu - (nxu + NX)
+            if right:
+                parts.append(ca.MX(NX, right))
+            rows.append(ca.horzcat(*parts))
+            rhs.append(-(Fk[:, k] - A_ @ Xb[:, k] - B_ @ Ub[:, k]))
+        Qs = np.zeros((NX, NX))
+        Qs[:NETA, :NETA] = np.diag(cfg.Q1)
+        R, P = cfg.R, ocp.Q3
+        g = []
+        for k in range(N):
+            g += [-2 * ca.DM(Qs) @ XR[:, k], -2 * ca.DM(R) @ UR[:, k]]
+        g.append(-2 * ca.DM(P) @ XR[:, N])
+        data = ca.Function("rti_qp_data", [Xb, Ub, XR, UR],
+                           [ca.vertcat(*rows), ca.vertcat(*rhs), ca.vertcat(*g)])
+        self.build_info = {"compiled": False, "cached": False, "compile_s": 0.0, "path": ""}
+        if compile:
+            self._data, self.build_info = compiled(data)
+        else:
+            self._data = data
+        blocks = []
+        for k in range(N):
+            blocks += [ca.DM(2 * Qs), ca.DM(2 * R)]
+        blocks.append(ca.DM(2 * P))
+        self._H = ca.sparsify(ca.diagcat(*blocks))
+        Asp = data.sparsity_out(0)
+        self._qp = ca.conic("rti_qp", "hpipm", {"h": self._H.sparsity(), "a": Asp}, {
+            "N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1),
+            "error_on_fail": False, "print_time": False,
+            "hpipm": {"mode": "speed_abs", "iter_max": 50, "warm_start": 0},
+        })
+        self._lbz = ocp.lbw[np.argsort(self._z_of_w)].copy()
+        self._ubz = ocp.ubw[np.argsort(self._z_of_w)].copy()
+        big = 1e8  # HPIPM takes no infinities
+        self._lbz = np.maximum(self._lbz, -big)
+        self._ubz = np.minimum(self._ubz, big)
+
+    def solve(self, p: np.ndarray, w0: np.ndarray, lam_w: np.ndarray | None,
+              lam_g: np.ndarray | None) -> BackendResult:
+        ocp, cfg, N = self.ocp, self.ocp.cfg, self.ocp.N
+        x0 = p[:NX]
+        o = NX + NX * (N + 1)
+        XR = p[NX:o].reshape(N + 1, NX).T
+        UR = p[o:o + NU * N].reshape(N, NU).T
+        cold = lam_w is None
+        iters = cfg.max_iter if cold else cfg.sqp_iterations
+        lbz, ubz = self._lbz.copy(), self._ubz.copy()
+        lbz[self._ix0] = x0
+        ubz[self._ix0] = x0
+        w = w0.copy()
+        t0 = time.perf_counter()
+        status, done = "not run", 0
+        for it in range(iters):
+            X, U = ocp.split(w)
+            A, b, g = self._data(X.T, U.T, XR, UR)
+            sol = self._qp(h=self._H, g=g, a=A, lba=b, uba=b, lbx=lbz, ubx=ubz)
+            st = self._qp.stats()
+            done = it + 1
+            if not st.get("success", False):
+                return BackendResult(w, None, None, False,
+                                     f"QP failed: {st.get('return_status', 'unknown')}", done, math.nan)
+            w_new = np.array(sol["x"]).ravel()[self._z_of_w]
+            step = float(np.max(np.abs(w_new - w)))
+            w = w_new
+            status = "RTI step" if not cold else "SQP converged"
+            if cold and step < max(cfg.tol, 1e-6) * 1e3:
+                break
+            if time.perf_counter() - t0 > cfg.max_cpu_time:
+                status = "time budget"
+                break
+        else:
+            if cold:
+                status = "SQP iteration limit"
+        ok = bool(np.all(np.isfinite(w)))
+        # dual guesses are not used by this backend; a non-None marker makes later calls warm
+        return BackendResult(w, np.zeros(0), np.zeros(0), ok, status, done, math.nan)
+
+
+#: solver name in config -> backend class
+BACKENDS: dict[str, Callable[[OCP], object]] = {"ipopt": IpoptBackend, "rti": RtiBackend}
 
 
 class NMPC:

@@ -21,6 +21,9 @@
 # delta_tau    the increment form: Rd on tau_k - tau_{k-1}; dtau_max optionally bounds it.
 # solver       ipopt: full convergence (the reference). max_iter, tol, max_cpu_time per solve;
 #              a solve that does not converge is reported not ok and not applied.
+#              rti: real-time iteration (Gauss-Newton SQP, HPIPM QP, compiled QP data cached
+#              under ~/.cache/rov-companion): sqp_iterations QPs per tick (1 = RTI), up to
+#              max_iter QPs on a cold start, max_cpu_time budget; no delta_tau.
 # l1.A_s       diagonal of the Hurwitz predictor matrix; l1.omega_co: low-pass bandwidth, rad/s.
 
 paper:
@@ -57,12 +60,12 @@ paper:
     A_s: [-5, -5, -5, -10, -10, -10]
     omega_co: [2, 2, 2, 2, 2, 2]
 
-tracking:
+tracking: &tracking
   # Beyond the paper: the input cost on tau - tau_ff (tau_ff = inverse dynamics of the
   # controller's model along the reference), so that the wrench needed to follow the
   # reference is not penalised and the NMPC does not lag. N = 20, dt = 0.05 s (a 1 s look-ahead).
   control_dt: 0.005
-  nmpc:
+  nmpc: &tracking_nmpc
     solver: ipopt
     N: 20
     dt: 0.05
@@ -83,3 +86,14 @@ tracking:
   l1:
     A_s: [-5, -5, -5, -10, -10, -10]
     omega_co: [2, 2, 2, 2, 2, 2]
+
+realtime:
+  # The companion's fast path (issue 7): the tracking OCP solved by real-time iteration, one
+  # QP per NMPC interval after a converged cold start. Same N, dt, weights and limits.
+  <<: *tracking
+  nmpc:
+    <<: *tracking_nmpc
+    solver: rti
+    sqp_iterations: 1
+    max_iter: 20
+    max_cpu_time: 0.02

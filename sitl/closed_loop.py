@@ -11,6 +11,7 @@ to the end of the run.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -37,7 +38,10 @@ class RunResult:
     tau_l1: np.ndarray
     sigma_hat: np.ndarray
     solve_ms: np.ndarray       # one entry per NMPC solve
+    step_ms: np.ndarray        # wall time of each controller step (steps entries)
+    solved: np.ndarray         # whether each tick ran the NMPC (steps entries)
     failures: np.ndarray       # times of failed solves
+    failure_status: list[str] = field(default_factory=list)   # solver status of each failure
     metrics: dict = field(default_factory=dict)
 
     @property
@@ -89,25 +93,34 @@ def simulate(vehicle: Vehicle, config: ControllerConfig, trajectory: Trajectory,
     X = np.empty((steps + 1, NX))
     taus = {k: np.zeros((steps, NU)) for k in ("tau", "tau_b", "tau_l1", "sigma_hat")}
     solve_ms: list[float] = []
+    step_ms = np.zeros(steps)
+    solved = np.zeros(steps, dtype=bool)
     failures: list[float] = []
+    failure_status: list[str] = []
     X[0] = plant.x
     report_every = max(1, steps // 10)
     for k in range(steps):
+        t0 = time.perf_counter()
         r = ctrl.step(float(t[k]), plant.x)
+        step_ms[k] = (time.perf_counter() - t0) * 1e3
+        solved[k] = r.solved
         if r.solved:
             solve_ms.append(r.solve_ms)
             if not r.ok:
                 failures.append(float(t[k]))
+                failure_status.append(r.status)
         taus["tau"][k], taus["tau_b"][k] = r.tau, r.tau_b
         taus["tau_l1"][k], taus["sigma_hat"][k] = r.tau_l1, r.sigma_hat
         X[k + 1] = plant.advance(r.tau + extra, dt)
         if not np.all(np.isfinite(X[k + 1])):
             X[k + 1:] = np.nan
             failures.append(float(t[k]))
+            failure_status.append("plant state non-finite")
             break
         if progress is not None and (k + 1) % report_every == 0:
             progress((k + 1) / steps)
     res = RunResult(t, X, trajectory.position(t), taus["tau"], taus["tau_b"], taus["tau_l1"],
-                    taus["sigma_hat"], np.array(solve_ms), np.array(failures))
+                    taus["sigma_hat"], np.array(solve_ms), step_ms, solved, np.array(failures),
+                    failure_status)
     res.metrics = metrics(res)
     return res

@@ -79,7 +79,9 @@ def _run_cell(job: tuple) -> tuple[int, dict, dict]:
     wall = time.perf_counter() - t0
     cell = {"trajectory": traj_name, "condition": cond_name, "controller": controller,
             **res.metrics}
-    return index, {k: cell[k] for k in CELL_KEYS}, {"wall_s": wall, **_decimate(res, cfg.control_dt)}
+    failed = [f"t={t:.2f} s {s}" for t, s in zip(res.failures, res.failure_status)]
+    return index, {k: cell[k] for k in CELL_KEYS}, {"wall_s": wall, "failed": failed,
+                                                     **_decimate(res, cfg.control_dt)}
 
 
 def _decimate(res: RunResult, dt: float) -> dict:
@@ -126,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
               f"{LABELS[cell['controller']]:8s} mean {cell['mean_error_m']:.4f} m  "
               f"max {cell['max_error_m']:.3f} m  solve {cell['solve_ms_median']:.1f} ms  "
               f"failures {cell['solver_failures']}  ({h['wall_s']:.0f} s)", flush=True)
+        for line in h["failed"][:5]:
+            print(f"        failed solve: {line}", flush=True)
 
     if args.jobs > 1:
         ctx = multiprocessing.get_context("spawn")

@@ -1,0 +1,271 @@
+"""``rov-bench solver``: how long one controller step takes, on one OCP and one closed loop.
+
+Setups, each flown in closed loop (L1+NMPC) on the same scenario (default: the paper's sine,
+no disturbance, 60 s, the ``tracking`` preset's OCP: N = 20, dt = 0.05 s):
+
+- ``ipopt``: the full-convergence solve (the reference);
+- ``fast``: the companion's fast path, real-time iteration with HPIPM and compiled QP data;
+- ``step``: the whole controller step on the fast path: NMPC + L1 + thrust allocation;
+- ``l1`` and ``allocation``: those two parts alone;
+- ``dompc``: do-mpc on the same OCP (discrete RK4 model, IPOPT), when do-mpc is installed.
+
+Prints median / p99 / max per setup with the ratios to IPOPT and do-mpc, and the closed-loop
+mean position error; reports the first-use compile time of the generated code and the peak RSS
+of a process that runs only the companion's controller (fast path + L1 + allocation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.control import ControllerConfig, load_controller_config
+from companion.model import NX, load_vehicle, rk4
+from companion.reference import load_trajectory
+from sitl.closed_loop import simulate
+from sitl.disturbances import load_condition
+
+HELP = "NMPC solve times: IPOPT vs the real-time fast path (and do-mpc), L1, allocation, RSS"
+
+SETUP_KEYS = ["name", "N", "dt", "median_ms", "p99_ms", "max_ms", "mean_error_m", "fallbacks"]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", type=Path, default=None, help="write the results here")
+    p.add_argument("--preset", default="tracking", help="controller preset whose OCP is timed")
+    p.add_argument("--trajectory", default="sine")
+    p.add_argument("--condition", default="none")
+    p.add_argument("--duration", type=float, default=60.0, help="simulated seconds per setup")
+    p.add_argument("--fresh-build", action="store_true",
+                   help="compile into an empty cache to measure the first-use compile time")
+    p.add_argument("--no-dompc", action="store_true", help="skip do-mpc even if installed")
+
+
+def with_solver(cfg: ControllerConfig, solver: str) -> ControllerConfig:
+    return dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, solver=solver))
+
+
+def _stats(ms: np.ndarray) -> dict:
+    ms = np.asarray(ms, dtype=float)
+    if ms.size == 0:
+        return {"median_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan")}
+    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+            "max_ms": float(np.max(ms))}
+
+
+def _allocator():
+    try:
+        from companion.allocation import Allocator
+        from companion.thrusters import load_thrusters
+    except ImportError:  # pragma: no cover - allocation is part of the companion
+        return None
+    return Allocator(load_thrusters())
+
+
+def _time_allocation(alloc, taus: np.ndarray) -> np.ndarray:
+    out = np.empty(len(taus))
+    for i, tau in enumerate(taus):
+        t0 = time.perf_counter()
+        alloc.wrench_to_pwm(tau)
+        out[i] = (time.perf_counter() - t0) * 1e3
+    return out
+
+
+def _time_l1(cfg: ControllerConfig, vehicle, states: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    from companion.l1 import L1Adaptive
+    l1 = L1Adaptive(vehicle, cfg.l1, cfg.control_dt, cfg.nmpc.tau_max)
+    l1.reset(states[0])
+    out = np.empty(len(taus))
+    for i, (x, tau) in enumerate(zip(states, taus)):
+        t0 = time.perf_counter()
+        l1.update(x)
+        l1.propagate(x, tau)
+        out[i] = (time.perf_counter() - t0) * 1e3
+    return out
+
+
+def _rss_probe(args: tuple) -> float:
+    """In a fresh process: build and run the companion's controller only; peak RSS in MB."""
+    preset, traj, duration = args
+    from companion.control import TrackingController
+    cfg = with_solver(load_controller_config(preset=preset), "rti")
+    veh = load_vehicle()
+    tr = load_trajectory(traj)
+    ctrl = TrackingController(veh, cfg, tr, use_l1=True)
+    alloc = _allocator()
+    F = rk4(veh, cfg.control_dt)
+    x = np.concatenate([tr.eta0, np.zeros(6)])
+    for k in range(int(round(duration / cfg.control_dt))):
+        r = ctrl.step(k * cfg.control_dt, x)
+        if alloc is not None:
+            alloc.wrench_to_pwm(r.tau)
+        x = np.array(F(x, r.tau, np.zeros(3))).ravel()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def companion_rss_mb(preset: str, trajectory: str, duration: float) -> float:
+    """Peak RSS of a clean interpreter that runs only :func:`_rss_probe`."""
+    code = ("import sys; from sitl.bench.solver import _rss_probe; "
+            f"print(_rss_probe(({preset!r}, {trajectory!r}, {duration!r})))")
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def _dompc_setup(cfg: ControllerConfig, vehicle, traj, duration: float) -> dict | None:
+    """do-mpc on the same OCP: discrete model x+ = F_RK4(x, tau), N, Q1, R, Q3, box; IPOPT."""
+    try:
+        import do_mpc  # type: ignore
+    except ImportError:
+        return None
+    import casadi as ca
+    from companion.nmpc import OCP, shooting_step
+    n = cfg.nmpc
+    ocp = OCP(vehicle, n)
+    F = shooting_step(vehicle, n)
+    model = do_mpc.model.Model("discrete")
+    x = model.set_variable("_x", "x", (NX, 1))
+    u = model.set_variable("_u", "tau", (6, 1))
+    xr = model.set_variable("_tvp", "x_ref", (NX, 1))
+    ur = model.set_variable("_tvp", "tau_ref", (6, 1))
+    model.set_rhs("x", F(x, u, ca.DM.zeros(3)))
+    model.setup()
+    mpc = do_mpc.controller.MPC(model)
+    mpc.settings.n_horizon = n.N
+    mpc.settings.t_step = n.dt
+    mpc.settings.store_full_solution = False
+    mpc.settings.nlpsol_opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
+    Qs = np.zeros((NX, NX))
+    Qs[:6, :6] = np.diag(n.Q1)
+    e = x - xr
+    du = u - ur
+    mpc.set_objective(lterm=ca.bilin(ca.DM(Qs), e, e) + ca.bilin(ca.DM(n.R), du, du),
+                      mterm=ca.bilin(ca.DM(ocp.Q3), e, e))
+    mpc.set_rterm(tau=0.0)
+    mpc.bounds["lower", "_u", "tau"] = -np.array(n.tau_max)
+    mpc.bounds["upper", "_u", "tau"] = np.array(n.tau_max)
+    tvp = mpc.get_tvp_template()
+    from companion.model import inverse_dynamics
+    tau_id = inverse_dynamics(vehicle)
+    state = {"t": 0.0}
+
+    def tvp_fun(t_now):
+        ts = state["t"] + n.dt * np.arange(n.N + 1)
+        X, nd = traj.state(ts)
+        for k in range(n.N + 1):
+            tvp["_tvp", k, "x_ref"] = X[k]
+            if n.input_cost == "feedforward":
+                tvp["_tvp", k, "tau_ref"] = np.array(tau_id(X[k], nd[k], np.zeros(3))).ravel()
+        return tvp
+
+    mpc.set_tvp_fun(tvp_fun)
+    mpc.setup()
+    from sitl.plant import Plant
+    x0 = np.concatenate([traj.eta0, np.zeros(6)])
+    plant = Plant(vehicle, None, x0=x0)
+    mpc.x0 = x0
+    mpc.set_initial_guess()
+    ms, errs = [], []
+    steps = int(round(duration / n.dt))
+    for k in range(steps):
+        state["t"] = k * n.dt
+        errs.append(float(np.linalg.norm(plant.x[:3] - traj.position(state["t"]))))
+        t0 = time.perf_counter()
+        tau = np.array(mpc.make_step(plant.x.reshape(-1, 1))).ravel()
+        ms.append((time.perf_counter() - t0) * 1e3)
+        plant.advance(tau, n.dt)
+    errs.append(float(np.linalg.norm(plant.x[:3] - traj.position(steps * n.dt))))
+    return {"name": "dompc", "N": n.N, "dt": n.dt, **_stats(np.array(ms)),
+            "mean_error_m": float(np.mean(errs)), "fallbacks": 0}
+
+
+def run(args: argparse.Namespace) -> int:
+    base = load_controller_config(preset=args.preset)
+    veh = load_vehicle()
+    traj = load_trajectory(args.trajectory)
+    cond = load_condition(args.condition)
+    n = base.nmpc
+    print(f"rov-bench solver: preset {args.preset} (N = {n.N}, dt = {n.dt:g} s), "
+          f"{args.trajectory}/{args.condition}, {args.duration:g} s closed loop, L1 on", flush=True)
+
+    # first use of the fast path: generate + compile (or load from the cache)
+    from companion.nmpc import OCP, RtiBackend
+    tmp = tempfile.TemporaryDirectory() if args.fresh_build else None
+    if tmp is not None:
+        os.environ["ROV_CACHE_DIR"] = tmp.name
+    t0 = time.perf_counter()
+    backend = RtiBackend(OCP(veh, with_solver(base, "rti").nmpc))
+    build = dict(backend.build_info, build_s=time.perf_counter() - t0)
+    print(f"fast path code: {'compiled' if build['compiled'] else 'interpreted'}"
+          f"{' (from cache)' if build['cached'] else ''}, compile {build['compile_s']:.1f} s, "
+          f"build {build['build_s']:.1f} s", flush=True)
+    del backend
+
+    setups: list[dict] = []
+    runs = {}
+    for name, solver in (("ipopt", "ipopt"), ("fast", "rti")):
+        cfg = with_solver(base, solver)
+        t0 = time.perf_counter()
+        res = simulate(veh, cfg, traj, cond, use_l1=True, duration=args.duration)
+        runs[name] = res
+        setups.append({"name": name, "N": n.N, "dt": n.dt, **_stats(res.solve_ms),
+                       "mean_error_m": res.metrics["mean_error_m"],
+                       "fallbacks": res.metrics["solver_failures"]})
+        print(f"  {name}: closed loop done in {time.perf_counter() - t0:.0f} s", flush=True)
+
+    fast = runs["fast"]
+    alloc = _allocator()
+    alloc_ms = _time_allocation(alloc, fast.tau) if alloc is not None else np.zeros(len(fast.tau))
+    l1_ms = _time_l1(with_solver(base, "rti"), veh, fast.x[:-1], fast.tau)
+    step_ms = fast.step_ms[fast.solved] + alloc_ms[fast.solved]
+    setups.append({"name": "step", "N": n.N, "dt": n.dt, **_stats(step_ms),
+                   "mean_error_m": fast.metrics["mean_error_m"],
+                   "fallbacks": fast.metrics["solver_failures"]})
+    setups.append({"name": "l1", "N": n.N, "dt": base.control_dt, **_stats(l1_ms),
+                   "mean_error_m": fast.metrics["mean_error_m"], "fallbacks": 0})
+    if alloc is not None:
+        setups.append({"name": "allocation", "N": n.N, "dt": base.control_dt,
+                       **_stats(alloc_ms), "mean_error_m": fast.metrics["mean_error_m"],
+                       "fallbacks": 0})
+    if not args.no_dompc:
+        t0 = time.perf_counter()
+        d = _dompc_setup(base, veh, traj, args.duration)
+        if d is None:
+            print("  dompc: do-mpc not installed (pip install '.[bench]'), skipped")
+        else:
+            setups.append(d)
+            print(f"  dompc: closed loop done in {time.perf_counter() - t0:.0f} s", flush=True)
+
+    rss = companion_rss_mb(args.preset, args.trajectory, min(args.duration, 10.0))
+
+    by = {s["name"]: s for s in setups}
+    print(f"{'setup':11s} {'median':>8s} {'p99':>8s} {'max':>8s}  {'x IPOPT':>8s} "
+          f"{'x do-mpc':>8s} {'mean err':>9s} {'fallbacks':>9s}")
+    for s in setups:
+        r_ip = by["ipopt"]["median_ms"] / s["median_ms"] if s["median_ms"] > 0 else float("nan")
+        r_dm = (by["dompc"]["median_ms"] / s["median_ms"]
+                if "dompc" in by and s["median_ms"] > 0 else float("nan"))
+        print(f"{s['name']:11s} {s['median_ms']:7.3f}ms {s['p99_ms']:7.3f}ms {s['max_ms']:7.2f}ms "
+              f" {r_ip:8.1f} {r_dm:8.1f} {s['mean_error_m']:8.4f}m {s['fallbacks']:9d}")
+    dev = 100 * (by["fast"]["mean_error_m"] / by["ipopt"]["mean_error_m"] - 1)
+    print(f"fast path mean error vs full solve: {dev:+.2f} %;  companion peak RSS {rss:.0f} MB")
+    if args.json:
+        report = {"setups": [{k: s[k] for k in SETUP_KEYS} for s in setups],
+                  "peak_rss_mb": rss, "build": build,
+                  "scenario": {"preset": args.preset, "trajectory": args.trajectory,
+                               "condition": args.condition, "duration_s": args.duration}}
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2))
+        print(f"wrote {args.json}")
+    if tmp is not None:
+        tmp.cleanup()
+    return 0

@@ -189,13 +189,14 @@ class FaultChannel:
         self._order = 0
         self._last_due = -math.inf
         self._held: tuple[bytes, float] | None = None              # (frame, arrived)
-        self._blackout_until = -math.inf
+        self._blackouts: list[tuple[float, float]] = []             # [start, end) windows
+        self._random_until = -math.inf
         self._next_random_blackout: float | None = None
 
     # -- blackouts -----------------------------------------------------------------------------
-    def blackout(self, now: float, seconds: float) -> None:
-        """Swallow every frame that arrives in [now, now + seconds)."""
-        self._blackout_until = max(self._blackout_until, now + seconds)
+    def blackout(self, start: float, seconds: float) -> None:
+        """Swallow every frame that arrives in [start, start + seconds)."""
+        self._blackouts.append((start, start + seconds))
 
     def in_blackout(self, now: float) -> bool:
         s = self.spec
@@ -204,9 +205,12 @@ class FaultChannel:
                 self._next_random_blackout = now + self.rng.expovariate(s.blackout_rate)
             while now >= self._next_random_blackout:
                 start = self._next_random_blackout
-                self._blackout_until = max(self._blackout_until, start + s.blackout_s)
+                self._random_until = max(self._random_until, start + s.blackout_s)
                 self._next_random_blackout = start + s.blackout_s + self.rng.expovariate(s.blackout_rate)
-        return now < self._blackout_until
+            if now < self._random_until:
+                return True
+        self._blackouts = [w for w in self._blackouts if w[1] > now]
+        return any(a <= now < b for a, b in self._blackouts)
 
     # -- in ------------------------------------------------------------------------------------
     def _schedule(self, data: bytes, now: float, arrived: float) -> None:
@@ -746,7 +750,8 @@ def frame_message(frame: bytes) -> Any:
     except Exception:  # a decoder bug on bad input: not a message
         return None
     for m in msgs:
-        if m.get_type() != "BAD_DATA":
+        t = m.get_type()
+        if t != "BAD_DATA" and not t.startswith("UNKNOWN"):   # unknown ids have no CRC check
             return m
     return None
 

@@ -141,8 +141,8 @@ def _engage(f, signed_gcs_key=None):
 
 
 def test_signed_companion_flies_a_signed_vehicle(key):
-    with proxied_flight(emulator=dict(signing_key=key)) as f:
-        f.companion.link.signing_key = key
+    with proxied_flight(emulator=dict(signing_key=key), signing_key=key.source) as f:  # link.signing_key
+        assert f.companion.link.signing_key == key
         _engage(f, key)
         f.step(40)
         assert f.companion.supervisor.mode is Mode.ACTIVE

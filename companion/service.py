@@ -249,7 +249,8 @@ class Companion:
             preflight_done=self.setup is not None,
             armed=self.armed,
             engage_requested=self._engage_requested(mode),
-            telemetry_fresh=att_age < self.cfg.stale_after and pos_age < self.cfg.stale_after,
+            telemetry_fresh=att_age < self.cfg.stale_after and (
+                pos_age < self.cfg.stale_after or not self.estimator.has_position),
             position_available=self.estimator.has_position,
             controller_ok=self._controller_ok,
             limits_ok=limits_ok, limit_reason=why,

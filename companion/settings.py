@@ -63,9 +63,9 @@ def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **ove
     root = read_yaml(path)
     root.only(["vehicle", "link", "telemetry", "loop", "output", "engage", "limits", "mission",
                "controller"])
-    link, tel, loop = root.section("link"), root.section("telemetry"), root.section("loop")
-    out, eng, lim = root.section("output"), root.section("engage"), root.section("limits")
-    mis, ctl = root.section("mission"), root.section("controller")
+    link, tel, loop = root.section("link", {}), root.section("telemetry", {}), root.section("loop", {})
+    out, eng, lim = root.section("output", {}), root.section("engage", {}), root.section("limits", {})
+    mis, ctl = root.section("mission", {}), root.section("controller", {})
     link.only(["connect", "source_system", "source_component", "target_system", "target_component",
                "signing_key",
                "heartbeat_timeout", "reconnect_period"])
@@ -76,7 +76,7 @@ def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **ove
     lim.only(["max_depth", "min_depth", "max_radius", "max_tilt"])
     mis.only(["trajectory", "placement", "duration", "waypoints"])
     ctl.only(["file", "preset", "l1", "max_failed_solves"])
-    connect = link.string("connect")
+    connect = link.string("connect", "tcp:127.0.0.1:5777")
     try:
         parse_endpoint(connect)
     except LinkError as exc:

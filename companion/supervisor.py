@@ -66,6 +66,7 @@ class Supervisor:
     transitions: list[tuple[Mode, Mode, str]] = field(default_factory=list)
     release_cause: str = ""
     _request_seen_idle: bool = False   # an engage request must rise while we are in STANDBY
+    _refused: str = ""
 
     @property
     def may_thrust(self) -> bool:
@@ -146,15 +147,20 @@ class Supervisor:
         if i.stop_requested:
             return self.mode
         if not i.telemetry_fresh:
-            log.warning("engage refused: telemetry is stale")
-            return self.mode
+            return self._refuse("telemetry is stale")
         if not i.position_available:
-            log.warning("engage refused: no position source (LOCAL_POSITION_NED); trajectory tasks need one")
-            return self.mode
+            return self._refuse("no position source (LOCAL_POSITION_NED); trajectory tasks need one")
         if not i.limits_ok:
-            log.warning("engage refused: %s", i.limit_reason or "limit")
-            return self.mode
+            return self._refuse(i.limit_reason or "limit")
+        self._refused = ""
         self._go(Mode.ACTIVE, "engaged by the operator")
+        return self.mode
+
+    def _refuse(self, why: str) -> Mode:
+        """Refuse an engage request; said once per reason, not every tick."""
+        if why != self._refused:
+            log.warning("engage refused: %s", why)
+            self._refused = why
         return self.mode
 
     def link_lost(self) -> None:

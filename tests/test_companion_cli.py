@@ -1,0 +1,130 @@
+"""rov-companion as an operator uses it: CLI errors, restore-vehicle, SIGTERM, no position, Rerun."""
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+
+from companion.cli import main
+from companion.supervisor import Mode
+from sitl.emulator import load_sitl_config
+from sitl.lockstep import flight
+from sitl.testing import MavClient, running_emulator
+
+MOTORS = list(range(33, 41))
+
+
+def test_bad_connection_string_is_one_line(capsys):
+    assert main(["run", "--connect", "localhost:5760"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rov-companion: error: connection 'localhost:5760': must be tcp:HOST:PORT")
+    assert "\n" not in err
+
+
+def test_bad_config_is_one_line(tmp_path, capsys):
+    cfg = tmp_path / "companion.yaml"
+    cfg.write_text("loop: {rate_hz: 5000}\nlink: {connect: 'tcp:127.0.0.1:5760'}\n")
+    assert main(["run", "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "loop.rate_hz" in err and "[1, 200]" in err and "\n" not in err
+
+
+def test_restore_vehicle_puts_motor_functions_back(capsys):
+    params = {f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)}
+    with running_emulator(params=params) as emu:
+        url = f"tcp:127.0.0.1:{emu.ports[0]}"
+        assert main(["restore-vehicle", "--connect", url, "--timeout", "10"]) == 0
+        assert [int(emu.get_param(f"SERVO{s}_FUNCTION")) for s in range(1, 9)] == MOTORS
+        assert "restored SERVO1_FUNCTION=33" in capsys.readouterr().out
+        assert main(["restore-vehicle", "--connect", url, "--timeout", "10"]) == 0
+        assert "nothing to restore" in capsys.readouterr().out
+
+
+def test_restore_vehicle_without_vehicle_fails_cleanly(capsys):
+    from sitl.process import free_port
+
+    rc = main(["restore-vehicle", "--connect", f"tcp:127.0.0.1:{free_port()}", "--timeout", "1"])
+    assert rc in (1, 2)
+    assert "rov-companion: error:" in capsys.readouterr().err
+
+
+def test_sigterm_releases_and_restores():
+    """A real rov-companion process, engaged and thrusting, gets SIGTERM: neutral, functions back.
+
+    The pilot arms once the companion is in STANDBY (its log says so). There is no joystick in
+    this test, so ArduSub's pilot-input failsafe (FS_PILOT_INPUT) is off: with it on, the idle
+    vehicle would refuse to arm or disarm after FS_PILOT_TIMEOUT, as it should.
+    """
+    with running_emulator(params={"FS_PILOT_INPUT": 0}) as emu, MavClient(emu.ports[0], source_system=250) as gcs:
+        url = f"tcp:127.0.0.1:{emu.ports[0]}"
+        proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "run", "--connect", url,
+                                 "--engage-now", "--status-period", "0", "--preset", "paper"],
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True)
+        lines: list[str] = []
+        standby, engaged = threading.Event(), threading.Event()
+
+        def read() -> None:
+            for line in proc.stderr:
+                lines.append(line)
+                if "-> STANDBY" in line:
+                    standby.set()
+                if "mission started" in line:
+                    engaged.set()
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        try:
+            assert standby.wait(60), "".join(lines)[-2000:]
+            assert gcs.arm().result == 0
+            assert engaged.wait(20), "".join(lines)[-2000:]
+            gcs.wait("SERVO_OUTPUT_RAW", lambda m: m.servo1_raw != 1500, timeout=10)
+            assert int(emu.get_param("SERVO1_FUNCTION")) == 59
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            reader.join(timeout=10)
+        err = "".join(lines)
+        assert proc.returncode == 0, err[-2000:]
+        assert [int(emu.get_param(f"SERVO{s}_FUNCTION")) for s in range(1, 9)] == MOTORS
+        assert "stop requested" in err and "SERVO functions restored" in err
+
+
+def test_no_position_source_refuses_engage(caplog):
+    cfg = dataclasses.replace(load_sitl_config(), local_position_delay_s=600.0)
+    with flight(engage_now=True, emulator=dict(config=cfg)) as f:
+        f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
+        f.gcs.arm()
+        f.step(int(2 / f.period))
+        assert f.companion.supervisor.mode is Mode.STANDBY
+        assert not f.companion.estimator.has_position
+        assert "no position source" in caplog.text
+
+
+def test_rerun_recording_written(tmp_path):
+    from companion.telemetry import RerunTelemetry
+
+    path = tmp_path / "flight.rrd"
+    with flight(engage_now=True) as f:
+        f.companion.telemetry = RerunTelemetry.from_spec(["save", str(path)])
+        f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
+        f.gcs.arm()
+        f.run_until(lambda r: r.mode is Mode.ACTIVE and r.result is not None, 3.0)
+        f.step(20)
+        f.companion.telemetry.close()
+    assert path.exists() and path.stat().st_size > 10_000
+
+
+def test_rerun_bad_spec():
+    from companion.config import ConfigError
+    from companion.telemetry import RerunTelemetry
+
+    with pytest.raises(ConfigError, match="must be 'spawn', 'save FILE.rrd' or 'connect"):
+        RerunTelemetry.from_spec(["save"])

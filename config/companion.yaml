@@ -38,6 +38,6 @@ mission:
     - {p: [2.0, 2.0, 1.0], speed: 0.3}
 controller:
   file: controller.yaml         # NMPC + L1 presets
-  preset: tracking
+  preset: realtime              # NMPC by real-time iteration (HPIPM, compiled); "tracking" = full IPOPT solve
   l1: true
   max_failed_solves: 3          # consecutive failed solves bridged by the shifted previous plan, then release

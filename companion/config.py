@@ -110,6 +110,13 @@ class Section:
                 raise self.fail(str(key), f"unknown field (allowed: {', '.join(allowed)})")
 
     # -- accessors -----------------------------------------------------------------------
+    def entry(self, name: str, what: str) -> "Section":
+        """The sub-section called ``name`` of a file of named entries (trajectories, conditions,
+        presets); an unknown name is one line listing the known ones."""
+        if name not in self.data:
+            raise ConfigError(f"{self.file}: unknown {what} {name!r} (known: {', '.join(self.keys())})")
+        return self.section(name)
+
     def section(self, key: str, default: Any = None) -> "Section":
         value = self._get(key, _REQUIRED if default is None else default)
         if value is None:

@@ -24,7 +24,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from companion.config import ConfigError, Section, read_yaml
+from companion.config import Section, read_yaml
 
 __all__ = [
     "Vehicle", "load_vehicle", "parse_vehicle", "Rzyx", "Tzyx", "Smtrx", "Jeta",

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.config import ConfigError, Section, read_yaml
+from companion.config import Section, read_yaml
 
 __all__ = ["Axis", "Reference", "Trajectory", "Waypoints", "HoldAfter", "load_trajectory",
            "trajectory_names", "parse_waypoints", "TRAJECTORIES_FILE"]
@@ -191,9 +191,7 @@ def trajectory_names(path: str | os.PathLike[str] = TRAJECTORIES_FILE) -> list[s
 def load_trajectory(name: str, path: str | os.PathLike[str] = TRAJECTORIES_FILE) -> Trajectory:
     """The trajectory called ``name`` in the scenarios file; unknown names give a ConfigError."""
     root = read_yaml(path)
-    if name not in root.data:
-        raise ConfigError(f"{root.file}: unknown trajectory {name!r} (known: {', '.join(root.keys())})")
-    sec = root.section(name)
+    sec = root.entry(name, "trajectory")
     sec.only(["x", "y", "z", "eta0"])
     axes = tuple(_parse_axis(sec.section(k, {})) for k in ("x", "y", "z"))
     eta0 = np.array(sec.vector("eta0", 6, -1e4, 1e4, [0.0] * 6))

@@ -9,11 +9,11 @@
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from companion.config import ConfigError, Section, read_yaml
+from companion.config import Section, read_yaml
 
 __all__ = ["Condition", "load_condition", "condition_names", "Disturbance", "CONDITIONS_FILE"]
 
@@ -59,9 +59,7 @@ def condition_names(path: str | os.PathLike[str] = CONDITIONS_FILE) -> list[str]
 def load_condition(name: str, path: str | os.PathLike[str] = CONDITIONS_FILE) -> Condition:
     """The condition called ``name``; unknown names and bad fields give a one-line ConfigError."""
     root = read_yaml(path)
-    if name not in root.data:
-        raise ConfigError(f"{root.file}: unknown condition {name!r} (known: {', '.join(root.keys())})")
-    sec = root.section(name)
+    sec = root.entry(name, "condition")
     sec.only(["kind", "velocity", "gain", "components", "controller_model_scale"])
     kind = sec.choice("kind", ["none", "current", "random", "waves"])
     velocity = tuple(sec.vector("velocity", 3, -5.0, 5.0)) if kind == "current" else (0.0,) * 3

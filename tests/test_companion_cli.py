@@ -1,13 +1,11 @@
 """rov-companion as an operator uses it: CLI errors, restore-vehicle, SIGTERM, no position, Rerun."""
 
 import dataclasses
-import os
 import signal
 import subprocess
 import sys
 import threading
 
-import numpy as np
 import pytest
 
 from companion.cli import main

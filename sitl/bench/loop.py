@@ -47,7 +47,6 @@ def run(args: argparse.Namespace) -> int:
     with sitl_process(scenario=args.scenario, duration=args.duration + 120) as (_proc, url):
         cfg = load_companion_config("companion.yaml", connect=url, **overrides)
         comp = Companion(cfg, engage_now=True)
-        lateness: list[float] = []
         durations: list[float] = []
         latency: list[float] = []
         starts: list[float] = []

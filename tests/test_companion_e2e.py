@@ -242,3 +242,36 @@ def test_mixer_output_tracks_and_releases():
         f.gcs.set_mode(2)                            # pilot selects ALT_HOLD: takes over
         f.run_until(lambda r: r.mode is Mode.STANDBY, 2.0)
         assert f.companion.supervisor.release_cause == "pilot mode change"
+
+
+def test_waypoint_mission_holds_the_last_point():
+    """mission: waypoints (relative to the engage pose), then holds the last point."""
+    with flight(engage_now=True, trajectory="waypoints") as f:
+        f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
+        f.gcs.arm()
+        f.run_until(lambda r: r.mode is Mode.ACTIVE and r.x_ref is not None, 3.0)
+        start = f.reports[-1].x[:3].copy()
+        # config/companion.yaml: (0,0,0) -> (2,0,0) at 0.3 m/s -> (2,2,1) at 0.3 m/s: ~14.1 s
+        f.step(int(22 / f.period))
+        last = f.reports[-1]
+        assert np.allclose(last.x_ref[:3], start + [2.0, 2.0, 1.0], atol=1e-6)
+        assert np.linalg.norm(last.x[:3] - last.x_ref[:3]) < 0.1
+        assert np.allclose(last.x_ref[6:9], 0.0)
+
+
+@pytest.mark.parametrize("pose,limit", [
+    ([0, 0, 120.0, 0, 0, 0], "depth 120.0 m > max_depth"),
+    ([0, 0, -1.0, 0, 0, 0], "depth -1.0 m < min_depth"),
+    ([0, 0, 5.0, 1.2, 0, 0], "tilt 1.20 rad > max_tilt"),
+    ([300.0, 0, 5.0, 0, 0, 0], "from the engage point > max_radius"),
+])
+def test_limits(pose, limit):
+    from companion.service import Companion
+    from companion.settings import load_companion_config
+
+    comp = Companion(load_companion_config(connect="tcp:127.0.0.1:9"))
+    x = np.zeros(12)
+    x[:6] = pose
+    ok, why = comp._limits(x, active=True)
+    assert not ok and limit in why
+    assert comp._limits(np.r_[0, 0, 5.0, np.zeros(9)], active=True) == (True, "")

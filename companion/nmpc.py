@@ -117,7 +117,8 @@ _BIG = 1e6
 def parse_nmpc_config(sec: Section, solvers: list[str] | None = None) -> NMPCConfig:
     """Read the ``nmpc`` section of a preset; every field is checked (one-line ConfigError)."""
     solvers = solvers or list(BACKENDS)
-    sec.only(["solver", "N", "dt", "substeps", "Q1", "Q2", "input_weight_units", "input_cost", "terminal",
+    sec.only(["solver", "N", "dt", "substeps", "Q1", "Q2", "input_weight_units", "input_cost",
+              "terminal",
               "terminal_scale", "tau_max", "delta_tau", "Rd", "dtau_max", "state_bounds",
               "max_iter", "tol", "max_cpu_time", "sqp_iterations"])
     state_lo = state_hi = None
@@ -388,6 +389,9 @@ def compiled(fn: ca.Function, *, flags: tuple[str, ...] = ("-O1",),
     return ca.external(fn.name(), str(so)), info
 
 
+_COLD_STEP_TOL = 1e-4  #: cold-start SQP stops when no variable moves more than this (m, rad, N)
+
+
 class RtiBackend:
     """Real-time iteration: Gauss-Newton SQP steps, each one structured QP solved by HPIPM.
 
@@ -396,9 +400,9 @@ class RtiBackend:
     ``x_{k+1} = F(xb_k, ub_k) + A_k (x_k - xb_k) + B_k (u_k - ub_k)``. The QP is posed in the
     absolute variables ``z = [x_0 u_0 x_1 ... u_{N-1} x_N]`` (HPIPM's stage order), with the
     box on tau and the state bounds as simple bounds. A warm tick runs ``sqp_iterations``
-    QPs (1: real-time iteration); a cold start iterates up to ``max_iter`` QPs until the step
-    is below ``tol``; both stop at the ``max_cpu_time`` budget. A QP that HPIPM does not
-    solve is reported not ok (the caller applies the shifted previous plan).
+    QPs (1: real-time iteration); a cold start iterates up to ``max_iter`` QPs until no
+    variable moves by more than 1e-4; both stop at the ``max_cpu_time`` budget. A QP that
+    HPIPM does not solve is reported not ok (the caller applies the shifted previous plan).
 
     The linearisation and QP data are one CasADi function, compiled with the system C compiler
     and cached on disk (:func:`compiled`); without a compiler it runs interpreted.
@@ -463,11 +467,10 @@ class RtiBackend:
             "error_on_fail": False, "print_time": False,
             "hpipm": {"mode": "speed_abs", "iter_max": 50, "warm_start": 0},
         })
-        self._lbz = ocp.lbw[np.argsort(self._z_of_w)].copy()
-        self._ubz = ocp.ubw[np.argsort(self._z_of_w)].copy()
+        w_of_z = np.argsort(self._z_of_w)
         big = 1e8  # HPIPM takes no infinities
-        self._lbz = np.maximum(self._lbz, -big)
-        self._ubz = np.minimum(self._ubz, big)
+        self._lbz = np.maximum(ocp.lbw[w_of_z], -big)
+        self._ubz = np.minimum(ocp.ubw[w_of_z], big)
 
     def solve(self, p: np.ndarray, w0: np.ndarray, lam_w: np.ndarray | None,
               lam_g: np.ndarray | None) -> BackendResult:
@@ -491,13 +494,13 @@ class RtiBackend:
             st = self._qp.stats()
             done = it + 1
             if not st.get("success", False):
-                return BackendResult(w, None, None, False,
-                                     f"QP failed: {st.get('return_status', 'unknown')}", done, math.nan)
+                status = f"QP failed: {st.get('return_status', 'unknown')}"
+                return BackendResult(w, None, None, False, status, done, math.nan)
             w_new = np.array(sol["x"]).ravel()[self._z_of_w]
             step = float(np.max(np.abs(w_new - w)))
             w = w_new
             status = "RTI step" if not cold else "SQP converged"
-            if cold and step < max(cfg.tol, 1e-6) * 1e3:
+            if cold and step < _COLD_STEP_TOL:
                 break
             if time.perf_counter() - t0 > cfg.max_cpu_time:
                 status = "time budget"

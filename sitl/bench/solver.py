@@ -25,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +111,18 @@ def _rss_probe(args: tuple) -> float:
         if alloc is not None:
             alloc.wrench_to_pwm(r.tau)
         x = np.array(F(x, r.tau, np.zeros(3))).ravel()
+    return peak_rss_mb()
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident set (VmHWM). Not ru_maxrss: Linux carries the parent's
+    peak across fork + exec into it, so a child of a big bench process would report that."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
@@ -238,7 +251,10 @@ def run(args: argparse.Namespace) -> int:
                        "fallbacks": 0})
     if not args.no_dompc:
         t0 = time.perf_counter()
-        d = _dompc_setup(base, veh, traj, args.duration)
+        with warnings.catch_warnings():   # do-mpc's notices about its optional features
+            warnings.simplefilter("ignore", UserWarning)
+            warnings.simplefilter("ignore", FutureWarning)
+            d = _dompc_setup(base, veh, traj, args.duration)
         if d is None:
             print("  dompc: do-mpc not installed (pip install '.[bench]'), skipped")
         else:

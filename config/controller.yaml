@@ -28,12 +28,14 @@
 
 paper:
   # The published setting: N = 5, Q1 = Q2 = 20 I (eqs. 37-38), |tau| <= 50.
-  # Sampling period (not given in the paper): dt = 0.2 s, a 1 s look-ahead. With N = 5 fixed
-  # the look-ahead is N dt; at 0.05 s (0.25 s) and 0.1 s the prototype barely tracked, and the
-  # paper's figures show close tracking, so its period was long. On this OCP (with the Riccati
-  # terminal weight) the undisturbed sine over 60 s gave a mean error of 0.26 m at 0.1 s,
-  # 0.17 m at 0.2 s and 0.08 m at 0.5 s; 0.2 s is the shortest period with close tracking whose
-  # 5 Hz re-planning still reacts within the 0.63 s period of the fastest wave component.
+  # Sampling period (not given in the paper): dt = 0.2 s, a 1 s look-ahead. With N = 5 fixed the
+  # look-ahead is N dt, and this cost makes the NMPC lag more the shorter it looks ahead.
+  # Measured here (NMPC alone, undisturbed sine, 60 s, RK4 at 0.05 s inside each interval):
+  #   dt = 0.05 s: mean error 0.34 m, 0.1 s: 0.26 m, 0.2 s: 0.17 m, 0.5 s: 0.07 m,
+  # with IPOPT solves of about 28, 59, 136 and 270 ms (median, two runs per core) and one
+  # failed solve at 0.5 s. The paper's figures show close tracking, so its period was long;
+  # 0.2 s tracks closely while the solve stays well inside the interval and tau_b is re-planned
+  # at 5 Hz; at 0.5 s the solve takes half the interval and the plan holds tau for 0.5 s.
   # Q2 units: on tau / tau_max (R = 20 / 50^2 I), see paper-notes: on raw newtons the vehicle
   # barely moves.
   control_dt: 0.005

@@ -218,6 +218,7 @@ class Result:
     nonneutral_not_engaged: int = 0
     releases: dict[str, int] = field(default_factory=dict)
     overruns: int = 0
+    telemetry_hz: dict[str, float] = field(default_factory=dict)   # accepted samples / s
     proxy: dict[str, dict[str, int]] = field(default_factory=dict)
     wall_s: float = 0.0
 
@@ -348,6 +349,9 @@ def run_cell(cell: Cell, args: argparse.Namespace, flight_s: float) -> Result:
         elif ph == "flying":
             if rep.mode is Mode.ACTIVE and rep.x_ref is not None:
                 errs.append(float(np.linalg.norm(rep.x[:3] - rep.x_ref[:3])))
+                if "t_fly" not in st:
+                    st["t_fly"], st["acc0"] = now, (comp.estimator.att.accepted, comp.estimator.pos.accepted)
+                st["acc1"], st["t_fly1"] = (comp.estimator.att.accepted, comp.estimator.pos.accepted), now
             elif rep.mode is not Mode.ACTIVE:
                 res.notes.append(f"released while flying: {comp.supervisor.release_cause}")
                 st["fault"] = now
@@ -426,6 +430,10 @@ def run_cell(cell: Cell, args: argparse.Namespace, flight_s: float) -> Result:
             nn += 1
     res.nonneutral_not_engaged = nn
     res.releases = dict(comp.counters.releases)
+    if "acc1" in st and st["t_fly1"] > st["t_fly"]:
+        dt = st["t_fly1"] - st["t_fly"]
+        res.telemetry_hz = {k: round((st["acc1"][i] - st["acc0"][i]) / dt, 1)
+                            for i, k in enumerate(("attitude", "position"))}
     if st.get("retries"):
         res.notes.append(f"engage needed {st['retries']} fresh request(s) from the pilot: the link "
                          f"dropped (heartbeat timeout) between request and engage; reconnects "

@@ -10,7 +10,7 @@ import pytest
 import companion.nmpc as nmpc_mod
 from companion.control import TrackingController, load_controller_config
 from companion.model import load_vehicle
-from companion.nmpc import NMPC, OCP, RtiBackend, compiled
+from companion.nmpc import OCP, RtiBackend, compiled
 from companion.reference import load_trajectory
 from sitl.closed_loop import simulate
 from sitl.disturbances import load_condition

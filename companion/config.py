@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import reprlib
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -65,6 +66,15 @@ def read_yaml(path: str | os.PathLike[str]) -> "Section":
 
 
 _REQUIRED: Any = object()
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict = 2, 8, 6
+_REPR.maxstring, _REPR.maxother = 60, 60
+
+
+def _short(value: Any) -> str:
+    """A bounded repr for error messages: a hostile YAML (nested aliases) stays one short line."""
+    return _REPR.repr(value)
 
 
 def _fmt(x: float) -> str:
@@ -122,7 +132,7 @@ class Section:
         if value is None:
             value = {}
         if not isinstance(value, dict):
-            raise self.fail(key, f"must be a mapping, got {value!r}")
+            raise self.fail(key, f"must be a mapping, got {_short(value)}")
         return Section(value, self.file, self.where(key))
 
     def number(self, key: str, lo: float, hi: float, default: float | None = None,
@@ -131,34 +141,34 @@ class Section:
         value = self._get(key, _REQUIRED if default is None else default)
         rng = f"{'(' if lo_open else '['}{_fmt(lo)}, {_fmt(hi)}]"
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(key, f"= {value!r}: must be a number in {rng}")
+            raise self.fail(key, f"= {_short(value)}: must be a number in {rng}")
         x = float(value)
         if not math.isfinite(x) or x > hi or x < lo or (lo_open and x == lo):
-            raise self.fail(key, f"= {value!r}: must be a number in {rng}")
+            raise self.fail(key, f"= {_short(value)}: must be a number in {rng}")
         return x
 
     def integer(self, key: str, lo: int, hi: int, default: int | None = None) -> int:
         value = self._get(key, _REQUIRED if default is None else default)
         if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-            raise self.fail(key, f"= {value!r}: must be an integer in [{lo}, {hi}]")
+            raise self.fail(key, f"= {_short(value)}: must be an integer in [{lo}, {hi}]")
         return int(value)
 
     def boolean(self, key: str, default: bool | None = None) -> bool:
         value = self._get(key, _REQUIRED if default is None else default)
         if not isinstance(value, bool):
-            raise self.fail(key, f"= {value!r}: must be true or false")
+            raise self.fail(key, f"= {_short(value)}: must be true or false")
         return value
 
     def string(self, key: str, default: str | None = None) -> str:
         value = self._get(key, _REQUIRED if default is None else default)
         if not isinstance(value, str) or not value:
-            raise self.fail(key, f"= {value!r}: must be a non-empty string")
+            raise self.fail(key, f"= {_short(value)}: must be a non-empty string")
         return value
 
     def choice(self, key: str, options: Sequence[str], default: str | None = None) -> str:
         value = self._get(key, _REQUIRED if default is None else default)
         if value not in options:
-            raise self.fail(key, f"= {value!r}: must be one of {', '.join(options)}")
+            raise self.fail(key, f"= {_short(value)}: must be one of {', '.join(options)}")
         return str(value)
 
     def vector(self, key: str, n: int, lo: float, hi: float, default: Sequence[float] | None = None,
@@ -166,7 +176,7 @@ class Section:
         """A list of exactly ``n`` finite numbers, each in [lo, hi]."""
         value = self._get(key, _REQUIRED if default is None else list(default))
         rng = f"[{_fmt(lo)}, {_fmt(hi)}]"
-        msg = f"= {value!r}: must be a list of {n} numbers, each in {rng}"
+        msg = f"= {_short(value)}: must be a list of {n} numbers, each in {rng}"
         if not isinstance(value, (list, tuple)) or len(value) != n:
             raise self.fail(key, msg)
         out = []
@@ -182,6 +192,6 @@ class Section:
     def items(self, key: str) -> list[Any]:
         value = self._get(key, _REQUIRED)
         if not isinstance(value, list) or not value:
-            raise self.fail(key, f"= {value!r}: must be a non-empty list")
+            raise self.fail(key, f"= {_short(value)}: must be a non-empty list")
         return value
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["PreflightError", "VehicleSetup", "check_vehicle", "PARAMS_TO_READ", "MOTOR_FUNCTION_BASE",
+__all__ = ["PreflightError", "PreflightIncomplete", "VehicleSetup", "check_vehicle", "PARAMS_TO_READ", "MOTOR_FUNCTION_BASE",
            "RCIN_FUNCTION_BASE", "GCS_SYSID_NAMES"]
 
 MOTOR_FUNCTION_BASE = 32   #: SERVOn_FUNCTION = 33..40 is Motor1..Motor8 (SRV_Channel.h)
@@ -27,6 +27,10 @@ class PreflightError(RuntimeError):
     """The vehicle cannot be controlled safely; the message is the one-line fix."""
 
 
+class PreflightIncomplete(PreflightError):
+    """Some parameters did not answer (a lossy link): ask again rather than give up."""
+
+
 @dataclass(frozen=True)
 class VehicleSetup:
     """What preflight learned: which servo output drives which motor, and the motor directions."""
@@ -41,7 +45,7 @@ class VehicleSetup:
 
 def _get(params: dict[str, float], name: str) -> float:
     if name not in params:
-        raise PreflightError(f"preflight: parameter {name} could not be read from the vehicle")
+        raise PreflightIncomplete(f"preflight: parameter {name} could not be read from the vehicle")
     return float(params[name])
 
 
@@ -55,7 +59,7 @@ def check_vehicle(params: dict[str, float], *, source_system: int = 255,
             f"preflight: FRAME_CONFIG = {int(frame)}: set FRAME_CONFIG = 2 (VECTORED_6DOF, the BlueROV2 Heavy)")
     gcs_name = next((n for n in GCS_SYSID_NAMES if n in params), None)
     if gcs_name is None:
-        raise PreflightError("preflight: neither SYSID_MYGCS (ArduSub 4.5) nor MAV_GCS_SYSID (4.7) could be read")
+        raise PreflightIncomplete("preflight: neither SYSID_MYGCS (ArduSub 4.5) nor MAV_GCS_SYSID (4.7) could be read")
     gcs = int(params[gcs_name])
     if gcs != source_system:
         raise PreflightError(

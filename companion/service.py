@@ -24,7 +24,8 @@ from companion.link import Link
 from companion.model import load_vehicle
 from companion.mixer import ChannelMapper
 from companion.output import NEUTRAL8, MixerOutput, PassthroughOutput
-from companion.preflight import PARAMS_TO_READ, PreflightError, VehicleSetup, check_vehicle
+from companion.preflight import (PARAMS_TO_READ, PreflightError, PreflightIncomplete, VehicleSetup,
+                                 check_vehicle)
 from companion.settings import CompanionConfig, build_reference
 from companion.state import StateEstimator
 from companion.supervisor import Inputs, Mode, Supervisor
@@ -108,6 +109,8 @@ class Companion:
         self.reference: Any = None
         self._failed_solves = 0
         self._mission_started = False
+        self._reboots_at_engage = 0
+        self._rates_checked = -math.inf
         self.blocking_work = False   # set by a tick that did blocking setup (preflight)
 
     # -- vehicle status from the heartbeat --------------------------------------------------
@@ -139,6 +142,7 @@ class Companion:
     def _on_new_link(self) -> None:
         self.estimator.reset()
         self._intervals_requested = False
+        self._rates_checked = -math.inf
         self.setup = None
         self.link.params.clear()
         if self.output is not None:
@@ -153,6 +157,24 @@ class Companion:
         if self.cfg.servo_hz > 0:
             self.link.set_message_interval(m.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, self.cfg.servo_hz)
         self._intervals_requested = True
+        self._rates_checked = self.clock()
+
+    def rates_ok(self, now: float) -> bool:
+        """Telemetry arrives at >= 80 % of the requested rates (position only once it exists)."""
+        att = self.estimator.att.rate(now) >= 0.8 * self.cfg.attitude_hz
+        pos = (not self.estimator.has_position
+               or self.estimator.pos.rate(now) >= 0.8 * self.cfg.position_hz)
+        return att and pos
+
+    def _check_rates(self, now: float) -> None:
+        """A lost SET_MESSAGE_INTERVAL leaves a source at ArduSub's default rate: ask again."""
+        if now - self._rates_checked < 1.0:
+            return
+        self._rates_checked = now
+        if not self.rates_ok(now):
+            log.info("telemetry below the requested rates (ATTITUDE %.1f Hz, LOCAL_POSITION_NED %.1f Hz):"
+                     " requesting again", self.estimator.att.rate(now), self.estimator.pos.rate(now))
+            self._request_rates()
 
     def _handle(self, msg: Any, now: float) -> None:
         t = msg.get_type()
@@ -177,7 +199,7 @@ class Companion:
             got.update(self.link.read_params(["MAV_GCS_SYSID"], timeout=2.0))
         missing = [n for n in PARAMS_TO_READ if n not in got]
         if missing:
-            raise PreflightError(f"preflight: the vehicle did not answer for parameter {missing[0]}")
+            raise PreflightIncomplete(f"preflight: the vehicle did not answer for parameter {missing[0]}")
         setup = check_vehicle(got, source_system=self.cfg.source_system, output=self.cfg.output)
         for w in setup.warnings:
             log.warning("preflight: %s", w)
@@ -244,13 +266,18 @@ class Companion:
         mode = self.supervisor.mode
         att_age, pos_age = self.estimator.ages(now)
         limits_ok, why = self._limits(x, mode is Mode.ACTIVE)
+        if mode is Mode.ACTIVE and self.estimator.reboots != self._reboots_at_engage:
+            limits_ok, why = False, "autopilot rebooted (time_boot_ms restarted)"
+        fresh = att_age < self.cfg.stale_after and (
+            pos_age < self.cfg.stale_after or not self.estimator.has_position)
+        if mode is not Mode.ACTIVE and not self.rates_ok(now):
+            fresh = False      # do not engage on telemetry slower than requested
         return Inputs(
             link_alive=self.link.is_open and self.link.heartbeat_age(now) < self.cfg.heartbeat_timeout,
             preflight_done=self.setup is not None,
             armed=self.armed,
             engage_requested=self._engage_requested(mode),
-            telemetry_fresh=att_age < self.cfg.stale_after and (
-                pos_age < self.cfg.stale_after or not self.estimator.has_position),
+            telemetry_fresh=fresh,
             position_available=self.estimator.has_position,
             controller_ok=self._controller_ok,
             limits_ok=limits_ok, limit_reason=why,
@@ -268,10 +295,16 @@ class Companion:
         alive = self.link.is_open and self.link.heartbeat_age(now) < self.cfg.heartbeat_timeout
         if alive and not self._intervals_requested:
             self._request_rates()
+        elif alive:
+            self._check_rates(now)
         x = self.estimator.state()
         sup = self.supervisor
         if sup.mode is Mode.PREFLIGHT and self.setup is None and alive:
-            self.preflight()
+            try:
+                self.preflight()
+            except PreflightIncomplete as exc:      # lost answers: stay in PREFLIGHT, ask again
+                self.blocking_work = True
+                log.warning("%s; retrying", exc)
         inputs = self._inputs(now, x)
         inputs.release_done = False
         prev = sup.mode
@@ -318,6 +351,7 @@ class Companion:
         """Engage: ask the output for control; the mission starts once the output is ready."""
         self._engaged_mode = self.vehicle_mode
         self._engage_used = True
+        self._reboots_at_engage = self.estimator.reboots
         self._controller_ok = True
         self._failed_solves = 0
         self._mission_started = False

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -36,12 +37,23 @@ class StateLimits:
     jump_floor: float = 0.5         # m or rad always allowed between samples (noise, wrap)
 
 
+#: consecutive samples on a new, restarted time_boot_ms timeline before it is believed a reboot
+REBOOT_CONFIRM = 5
+
+
 @dataclass
 class _Source:
     last_time: float = -math.inf      # companion clock of the last accepted sample
     last_boot_ms: int = -1
     accepted: int = 0
     rejected: int = 0
+    reboot_seen: int = 0              # consecutive samples on a candidate new timeline
+    reboot_last: int = -1
+    arrivals: deque = field(default_factory=lambda: deque(maxlen=256))
+
+    def rate(self, now: float, window: float = 1.0) -> float:
+        """Accepted samples per second over the last ``window`` seconds."""
+        return sum(1 for t in self.arrivals if now - window < t <= now) / window
 
 
 @dataclass
@@ -52,6 +64,7 @@ class StateEstimator:
     att: _Source = field(default_factory=_Source)
     pos: _Source = field(default_factory=_Source)
     reasons: dict[str, int] = field(default_factory=dict)
+    reboots: int = 0
 
     def _reject(self, src: _Source, why: str) -> bool:
         src.rejected += 1
@@ -62,14 +75,25 @@ class StateEstimator:
 
     def _time_ok(self, src: _Source, boot_ms: int, name: str) -> bool:
         if src.last_boot_ms >= 0 and boot_ms < src.last_boot_ms:
-            # a large step back is a reboot of the autopilot: accept it as a new start
+            # A large step back may be a reboot of the autopilot. One forged or stray frame must
+            # not reset the checks: believe it only after REBOOT_CONFIRM consecutive samples that
+            # move forward on the new timeline.
             if src.last_boot_ms - boot_ms > 10_000:
-                log.warning("%s time_boot_ms went back %d ms: autopilot reboot", name,
-                            src.last_boot_ms - boot_ms)
-                src.last_boot_ms = -1
-                src.last_time = -math.inf
-                return True
+                if src.reboot_last >= 0 and 0 < boot_ms - src.reboot_last < 2000:
+                    src.reboot_seen += 1
+                else:
+                    src.reboot_seen = 1
+                src.reboot_last = boot_ms
+                if src.reboot_seen >= REBOOT_CONFIRM:
+                    log.warning("%s time_boot_ms restarted (%d ms back): autopilot reboot", name,
+                                src.last_boot_ms - boot_ms)
+                    self.reboots += 1
+                    src.last_boot_ms, src.last_time = -1, -math.inf
+                    src.reboot_seen, src.reboot_last = 0, -1
+                    return True
+                return self._reject(src, f"{name} timestamp went backwards (reboot not confirmed)")
             return self._reject(src, f"{name} timestamp went backwards")
+        src.reboot_seen, src.reboot_last = 0, -1
         return True
 
     def _jump_ok(self, src: _Source, old: np.ndarray, new: np.ndarray, boot_ms: int,
@@ -100,6 +124,7 @@ class StateEstimator:
         self.attitude = vals
         self.att.last_time, self.att.last_boot_ms = now, boot_ms
         self.att.accepted += 1
+        self.att.arrivals.append(now)
         return True
 
     def on_position(self, now: float, boot_ms: int, x: float, y: float, z: float,
@@ -118,6 +143,7 @@ class StateEstimator:
         self.position = vals
         self.pos.last_time, self.pos.last_boot_ms = now, boot_ms
         self.pos.accepted += 1
+        self.pos.arrivals.append(now)
         return True
 
     def ages(self, now: float) -> tuple[float, float]:

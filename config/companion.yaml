@@ -7,7 +7,8 @@ link:
   source_component: 191         # MAV_COMP_ID_ONBOARD_COMPUTER
   target_system: 1              # SYSID_THISMAV default [5]
   target_component: 1
-  heartbeat_timeout: 2.0        # s without a vehicle HEARTBEAT (sent at 1 Hz [8]) = link lost
+  heartbeat_timeout: 3.5        # s without a vehicle HEARTBEAT (1 Hz [8]) = link lost; > 3 periods so one
+                                # lost heartbeat is not a loss (a dead link is caught by stale_after first)
   reconnect_period: 2.0         # s between reconnect attempts
   signing_key: null             # MAVLink 2 signing key file (mode 600), e.g. /etc/rov-companion/signing.key; null = off
 telemetry:

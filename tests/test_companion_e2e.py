@@ -6,6 +6,8 @@ the reference, so 0.15 m over the first 15 s is a generous but meaningful bound 
 sine drifts metres away within seconds, see `rov-bench plant --condition current`).
 """
 
+import logging
+
 import numpy as np
 import pytest
 from pymavlink import mavutil
@@ -275,3 +277,37 @@ def test_limits(pose, limit):
     ok, why = comp._limits(x, active=True)
     assert not ok and limit in why
     assert comp._limits(np.r_[0, 0, 5.0, np.zeros(9)], active=True) == (True, "")
+
+
+def test_lost_rate_request_is_asked_again(caplog):
+    """A SET_MESSAGE_INTERVAL that did not take leaves ArduSub's default rate: the companion
+    notices, refuses to engage on slow telemetry, asks again and gets the rate back. (No joystick
+    here: the pilot-input failsafe is off so the late arming is not undone.)"""
+    with flight(emulator=dict(params={"FS_PILOT_INPUT": 0})) as f:
+        f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
+        f.step(int(1.5 / f.period))
+        caplog.clear()
+        caplog.set_level(logging.INFO, logger="companion.service")
+        f.gcs.set_message_interval(M.MAVLINK_MSG_ID_ATTITUDE, 5)   # as if ours had been lost
+        f.gcs.arm()
+        f.step(2)
+        f.gcs.set_mode(GUIDED)
+        f.step(10)
+        assert f.companion.supervisor.mode is Mode.STANDBY        # slow telemetry: no engage
+        f.run_until(lambda r: r.mode is Mode.ACTIVE, 4.0)
+        assert "requesting again" in caplog.text
+        assert f.companion.estimator.att.rate(f.emu.time) >= 40
+
+
+def test_preflight_survives_lost_parameter_answers():
+    """30 % of the vehicle's frames lost: preflight asks again instead of giving up."""
+    from sitl.faults import FaultSpec, proxied_flight
+
+    with proxied_flight(down=FaultSpec(loss=0.3, seed=3)) as f:
+        for _ in range(int(30 / 0.05)):
+            f.emu.advance(0.05)
+            rep = f.companion.tick(f.emu.time)
+            if rep.mode is Mode.STANDBY:
+                break
+        assert f.companion.supervisor.mode is Mode.STANDBY
+        assert f.companion.setup is not None

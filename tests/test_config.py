@@ -92,3 +92,17 @@ def test_unknown_scenario_names():
         load_trajectory("circle")
     with pytest.raises(ConfigError, match=r"unknown condition 'storm'"):
         load_condition("storm")
+
+
+def test_alias_bomb_error_stays_short(tmp_path):
+    """Nested YAML aliases must not turn an error message into hundreds of megabytes."""
+    bomb = "a: &a [x, x, x, x, x, x, x, x, x]\n"
+    for i, name in enumerate("bcdefgh"):
+        prev = "abcdefgh"[i]
+        bomb += f"{name}: &{name} [*{prev}, *{prev}, *{prev}, *{prev}, *{prev}, *{prev}, *{prev}, *{prev}, *{prev}]\n"
+    bomb += "rigid_body: *h\n"
+    p = tmp_path / "bomb.yaml"
+    p.write_text(bomb)
+    with pytest.raises(ConfigError) as info:
+        load_vehicle(p)
+    assert len(str(info.value)) < 500

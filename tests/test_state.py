@@ -53,5 +53,27 @@ def test_ages_and_reboot():
     assert s.ages(5.0) == (math.inf, math.inf) and not s.has_position
     s.on_attitude(1.0, 50_000, 0, 0, 0, 0, 0, 0)
     assert s.ages(1.5)[0] == pytest.approx(0.5)
-    # autopilot reboot: time_boot_ms restarts
-    assert s.on_attitude(2.0, 100, 0, 0, 0, 0, 0, 0)
+    # autopilot reboot: time_boot_ms restarts; believed after REBOOT_CONFIRM samples
+    accepted = [s.on_attitude(2.0 + 0.02 * k, 100 + 20 * k, 0, 0, 0, 0, 0, 0) for k in range(5)]
+    assert accepted == [False] * 4 + [True] and s.reboots == 1
+
+
+def test_one_forged_reboot_frame_is_rejected_but_a_real_reboot_is_believed():
+    s = StateEstimator()
+    assert s.on_position(0.0, 60_000, 0.0, 0, 0, 0, 0, 0)
+    # a forged frame claiming time_boot_ms = 0 and 20 m away: rejected, counted
+    assert not s.on_position(0.02, 0, 20.0, 0, 0, 0, 0, 0)
+    assert s.on_position(0.04, 60_040, 0.01, 0, 0, 0, 0, 0)
+    assert s.reboots == 0 and s.pos.rejected == 1
+    # a real reboot: samples keep coming, forward, on the new timeline
+    results = [s.on_position(0.1 + 0.02 * k, 100 + 20 * k, 0.0, 0, 0, 0, 0, 0) for k in range(6)]
+    assert results[:4] == [False] * 4 and results[4] and results[5]
+    assert s.reboots == 1
+
+
+def test_rate_meter():
+    s = StateEstimator()
+    for k in range(100):
+        s.on_attitude(k * 0.02, 1000 + 20 * k, 0, 0, 0, 0, 0, 0)
+    assert s.att.rate(99 * 0.02) == pytest.approx(50, abs=1)
+    assert s.att.rate(10.0) == 0

@@ -137,13 +137,21 @@ def load_vehicle(path: str | os.PathLike[str] = "vehicle/bluerov2_heavy.yaml") -
 # ---------------------------------------------------------------------------------------------
 # Kinematics, eqs. (1)-(5)
 # ---------------------------------------------------------------------------------------------
+def _matrix(rows: list[list[Any]]) -> Any:
+    """Rows of entries as a numpy array when every entry is a number (fast numeric use, e.g.
+    the companion's telemetry), else as a CasADi matrix (symbolic use in the dynamics)."""
+    if all(isinstance(e, (int, float, np.floating, np.integer)) for r in rows for e in r):
+        return np.array(rows, dtype=float)
+    return ca.vertcat(*[ca.horzcat(*r) for r in rows])
+
+
 def Smtrx(a: Any) -> Any:
     """Skew-symmetric cross-product matrix: S(a) b = a x b."""
-    return ca.vertcat(
-        ca.horzcat(0, -a[2], a[1]),
-        ca.horzcat(a[2], 0, -a[0]),
-        ca.horzcat(-a[1], a[0], 0),
-    )
+    return _matrix([
+        [0, -a[2], a[1]],
+        [a[2], 0, -a[0]],
+        [-a[1], a[0], 0],
+    ])
 
 
 def Rzyx(phi: Any, theta: Any, psi: Any) -> Any:
@@ -151,22 +159,22 @@ def Rzyx(phi: Any, theta: Any, psi: Any) -> Any:
     cphi, sphi = ca.cos(phi), ca.sin(phi)
     cth, sth = ca.cos(theta), ca.sin(theta)
     cpsi, spsi = ca.cos(psi), ca.sin(psi)
-    return ca.vertcat(
-        ca.horzcat(cpsi * cth, -spsi * cphi + cpsi * sth * sphi, spsi * sphi + cpsi * cphi * sth),
-        ca.horzcat(spsi * cth, cpsi * cphi + sphi * sth * spsi, -cpsi * sphi + sth * spsi * cphi),
-        ca.horzcat(-sth, cth * sphi, cth * cphi),
-    )
+    return _matrix([
+        [cpsi * cth, -spsi * cphi + cpsi * sth * sphi, spsi * sphi + cpsi * cphi * sth],
+        [spsi * cth, cpsi * cphi + sphi * sth * spsi, -cpsi * sphi + sth * spsi * cphi],
+        [-sth, cth * sphi, cth * cphi],
+    ])
 
 
 def Tzyx(phi: Any, theta: Any) -> Any:
     """Euler-rate transform R_2: Theta_dot = T(Theta) omega, eq. (5) (singular at theta = +-90 deg)."""
     cphi, sphi = ca.cos(phi), ca.sin(phi)
     cth, tth = ca.cos(theta), ca.tan(theta)
-    return ca.vertcat(
-        ca.horzcat(1, sphi * tth, cphi * tth),
-        ca.horzcat(0, cphi, -sphi),
-        ca.horzcat(0, sphi / cth, cphi / cth),
-    )
+    return _matrix([
+        [1, sphi * tth, cphi * tth],
+        [0, cphi, -sphi],
+        [0, sphi / cth, cphi / cth],
+    ])
 
 
 def Jeta(eta: Any) -> Any:

@@ -16,7 +16,6 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
-import casadi as ca
 import numpy as np
 
 from companion.model import Rzyx
@@ -161,7 +160,7 @@ class StateEstimator:
     def state(self) -> np.ndarray:
         """The 12-state [x y z phi theta psi u v w p q r] from the latest accepted samples."""
         phi, theta, psi = self.attitude[:3]
-        R = np.array(ca.DM(Rzyx(phi, theta, psi)))
+        R = Rzyx(float(phi), float(theta), float(psi))   # numeric: a numpy array
         nu1 = R.T @ self.position[3:6]
         return np.concatenate([self.position[:3], self.attitude[:3], nu1, self.attitude[3:]])
 

@@ -14,6 +14,8 @@ RNG = np.random.default_rng(42)
 
 
 def ev(expr):
+    if isinstance(expr, np.ndarray):          # numeric inputs give numpy directly
+        return expr
     return np.array(ca.DM(ca.evalf(expr)))
 
 
@@ -92,6 +94,15 @@ def test_steady_state_speed(vehicle, axis, lin, quad, force):
     for _ in range(2000):
         x = np.array(F(x, tau, np.zeros(3))).ravel()
     assert x[6 + axis] == pytest.approx(expected, rel=0.01)
+
+
+def test_numeric_and_symbolic_rotation_agree():
+    """Rzyx on floats (numpy, the companion's telemetry path) equals the CasADi expression."""
+    for phi, th, psi in RNG.uniform(-1.2, 1.2, (10, 3)):
+        num = Rzyx(float(phi), float(th), float(psi))
+        assert isinstance(num, np.ndarray)
+        sym = np.array(ca.DM(ca.evalf(Rzyx(ca.DM(phi), ca.DM(th), ca.DM(psi)))))
+        assert np.allclose(num, sym, atol=1e-14)
 
 
 def test_rotation_orthonormal_and_kinematics(vehicle):

@@ -8,6 +8,7 @@ fixed-rate loop calls, and what lockstep tests call directly with their own cloc
 from __future__ import annotations
 
 import dataclasses
+import gc
 import logging
 import math
 import time
@@ -225,6 +226,11 @@ class Companion:
                                                  build_reference(self.cfg, np.zeros(3)),
                                                  use_l1=self.cfg.use_l1)
         self.blocking_work = True
+        # Everything built so far (CasADi functions, compiled code, config) lives as long as the
+        # service: keep it out of the garbage collector's scans so that collections during
+        # ACTIVE stay short.
+        gc.collect()
+        gc.freeze()
         log.info("preflight passed: MOT_n_DIRECTION %s, RC_OVERRIDE_TIME %.1f s, output %s",
                  list(dirs), setup.override_timeout, self.cfg.output)
         return setup

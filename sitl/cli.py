@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--signing-key", metavar="FILE", default=None,
                    help="MAVLink 2 signing: refuse unsigned or wrongly signed input, sign output "
                         "(key file: 64 hex digits or a passphrase, mode 600)")
+    p.add_argument("--depth", type=float, default=None, metavar="M",
+                   help="start this deep (m, z down) instead of config start.eta")
     p.add_argument("--quiet", action="store_true", help="only warnings and errors")
     return p
 
@@ -79,8 +81,14 @@ def main(argv: list[str] | None = None) -> int:
     if not (math.isfinite(args.status_period) and args.status_period > 0):
         print("rov-sitl: error: --status-period must be > 0", file=sys.stderr)
         return 2
+    x0 = None
+    if args.depth is not None:
+        if not (math.isfinite(args.depth) and -1.0 <= args.depth <= 300.0):
+            print(f"rov-sitl: error: --depth {args.depth}: must be a number in [-1, 300] m", file=sys.stderr)
+            return 2
+        x0 = [0.0, 0.0, args.depth] + [0.0] * 9
     try:
-        emu = Emulator(config=args.config, listen=args.listen, gcs=args.gcs,
+        emu = Emulator(config=args.config, x0=x0, listen=args.listen, gcs=args.gcs,
                        scenario=args.scenario, speed=args.speed, lockstep=args.lockstep,
                        params_file=args.params, profile=args.profile, seed=args.seed,
                        params=dict(args.param), signing_key=args.signing_key)

@@ -34,6 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default=None, help="controller preset (default: config/companion.yaml)")
     p.add_argument("--no-l1", action="store_true", help="NMPC alone")
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for demo.rrd, demo.png, demo.json")
+    p.add_argument("--depth", type=float, default=12.0,
+                   help="start depth, m (default 12: the sine climbs 10 m above its start)")
     p.add_argument("--no-rerun", action="store_true", help="do not write the Rerun recording")
     return p
 
@@ -82,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
 
     load_condition(args.scenario)      # unknown scenario: one-line error before anything starts
     telemetry = None
-    with sitl_process(scenario=args.scenario, duration=args.duration + 60) as (sitl, url):
+    with sitl_process(scenario=args.scenario, duration=args.duration + 60,
+                      extra=["--depth", f"{args.depth:g}"]) as (sitl, url):
         port = int(url.rsplit(":", 1)[1])
         print(f"rov-demo: rov-sitl on {url} (scenario {args.scenario})", flush=True)
         cfg = load_companion_config("companion.yaml", connect=url, **overrides)
@@ -122,6 +125,10 @@ def run(args: argparse.Namespace) -> int:
                     sys.stdout.flush()
 
             def should_stop() -> bool:
+                if engaged_at and companion.supervisor.mode not in (Mode.ACTIVE, Mode.RELEASING):
+                    if not companion.stop_requested:
+                        log.error("rov-demo: the companion released: %s", companion.supervisor.release_cause)
+                    return True
                 if time.monotonic() - start > args.duration + 60:
                     log.error("rov-demo: time limit reached")
                     return True
@@ -137,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
             companion.shutdown()
             try:
                 gcs.disarm()
-            except AssertionError:
+            except (AssertionError, ConnectionError):
                 log.warning("rov-demo: no disarm ACK")
         if not history:
             print("rov-demo: error: the companion never engaged", file=sys.stderr)
@@ -168,6 +175,10 @@ def run(args: argparse.Namespace) -> int:
             telemetry.close()
             wrote.append(str(args.out / "demo.rrd"))
         print(f"rov-demo: wrote {', '.join(wrote)}")
+        early = {c: n for c, n in companion.counters.releases.items() if c != "stop requested"}
+        if early:
+            print(f"rov-demo: error: the companion released before the end: {early}", file=sys.stderr)
+            return 1
         return 0
 
 

@@ -73,8 +73,16 @@ class MavClient:
         self.conn = mavutil.mavlink_connection(url, source_system=source_system,
                                                source_component=source_component, autoreconnect=False)
         self.mav = self.conn.mav
+        if hasattr(self.conn, "handle_eof"):
+            # pymavlink prints "EOF on TCP socket" and carries on; a vanished vehicle is an error
+            self.conn.handle_eof = self._closed
+            self.conn.handle_disconnect = self._closed
         if heartbeat:
             self.wait("HEARTBEAT")
+
+    @staticmethod
+    def _closed() -> None:
+        raise ConnectionError("the vehicle closed the connection")
 
     def close(self) -> None:
         try:

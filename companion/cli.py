@@ -97,6 +97,7 @@ def run_service(args: argparse.Namespace) -> int:
     cfg = _load(args)
     companion = Companion(cfg, engage_now=args.engage_now, telemetry=_telemetry(args.rerun))
     notifier = Notifier()
+    companion.link.keepalive = notifier.watchdog      # alive (not healthy) while a wait blocks
     stop = {"signal": None}
 
     def on_signal(signum: int, _frame: Any) -> None:

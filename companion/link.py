@@ -81,6 +81,7 @@ class Link:
         self.last_vehicle_heartbeat = -math.inf
         self.vehicle_heartbeat: Any = None
         self.params: dict[str, float] = {}
+        self.keepalive: Callable[[], None] | None = None
         self.bad_frames = 0
         self.foreign = 0
         self.received = 0
@@ -251,6 +252,8 @@ class Link:
                 if on_message is not None:
                     on_message(msg)
             self.heartbeat_if_due()
+            if self.keepalive is not None:
+                self.keepalive()        # e.g. the systemd watchdog: blocked here, not hung
             if predicate():
                 return True
             if time.monotonic() >= deadline or self.conn is None:
@@ -258,17 +261,24 @@ class Link:
             time.sleep(0.002)  # pacing of a real-time poll loop, not test synchronisation
 
     def read_params(self, names: Iterable[str], timeout: float = 3.0, retries: int = 3,
-                    on_message: Callable[[Any], None] | None = None) -> dict[str, float]:
-        """Read ``names`` with PARAM_REQUEST_READ; returns those that answered."""
-        names = list(names)
+                    on_message: Callable[[Any], None] | None = None,
+                    any_of: Iterable[str] = ()) -> dict[str, float]:
+        """Read ``names`` (all needed) and ``any_of`` (one of them is enough, e.g. the 4.5 and
+        4.7 names of one parameter) with PARAM_REQUEST_READ; returns those that answered."""
+        names, alternatives = list(names), list(any_of)
+
+        def complete() -> bool:
+            return all(n in self.params for n in names) and (
+                not alternatives or any(n in self.params for n in alternatives))
+
         for _ in range(retries):
-            missing = [n for n in names if n not in self.params]
-            if not missing:
+            if complete():
                 break
-            for n in missing:
-                self.request_param(n)
-            self.wait(lambda: all(n in self.params for n in names), timeout / retries, on_message)
-        return {n: self.params[n] for n in names if n in self.params}
+            for n in names + alternatives:
+                if n not in self.params:
+                    self.request_param(n)
+            self.wait(complete, timeout / retries, on_message)
+        return {n: self.params[n] for n in names + alternatives if n in self.params}
 
     def write_params(self, values: dict[str, float], timeout: float = 3.0, retries: int = 3,
                      on_message: Callable[[Any], None] | None = None) -> bool:

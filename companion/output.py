@@ -105,15 +105,17 @@ class PassthroughOutput:
         self.ready = False
         self._neutral_left = self.neutral_ticks
         self._restoring = False
-        self._deadline = now + self.param_timeout + self.neutral_ticks
 
-    def release_step(self, now: float) -> bool:
-        """Neutral for ``neutral_ticks``, then restore the functions; True when all confirmed."""
+    def release_step(self, now: float, may_restore: bool = True) -> bool:
+        """Neutral for ``neutral_ticks``, then (once ``may_restore``: the vehicle is in a safe
+        mode) restore the functions; True when all are confirmed."""
         if not self.in_passthrough:
             return True
         self.neutral()
         if self._neutral_left > 0:
             self._neutral_left -= 1
+            return False
+        if not may_restore:
             return False
         want = self._restore_values()
         if all(self.link.params.get(n) == v for n, v in want.items()):
@@ -202,8 +204,10 @@ class MixerOutput:
     def begin_release(self, now: float) -> None:
         self.ready = False
 
-    def release_step(self, now: float) -> bool:
+    def release_step(self, now: float, may_restore: bool = True) -> bool:
         self.neutral()
+        if not may_restore:
+            return False
         self.link.release_channels(self.CHANNELS)
         return True
 

@@ -25,8 +25,8 @@ from companion.link import Link
 from companion.model import load_vehicle
 from companion.mixer import ChannelMapper
 from companion.output import NEUTRAL8, MixerOutput, PassthroughOutput
-from companion.preflight import (PARAMS_TO_READ, PreflightError, PreflightIncomplete, VehicleSetup,
-                                 check_vehicle)
+from companion.preflight import (GCS_SYSID_NAMES, PARAMS_TO_READ, PreflightError, PreflightIncomplete,
+                                 VehicleSetup, check_vehicle)
 from companion.settings import CompanionConfig, build_reference
 from companion.state import StateEstimator
 from companion.supervisor import Inputs, Mode, Supervisor
@@ -57,6 +57,7 @@ class Counters:
     solver_failures: int = 0
     nonfinite: int = 0
     reconnects: int = 0
+    tick_errors: int = 0
     releases: dict[str, int] = field(default_factory=dict)
 
 
@@ -111,6 +112,8 @@ class Companion:
         self._failed_solves = 0
         self._mission_started = False
         self._reboots_at_engage = 0
+        self._release_started = 0.0
+        self._mode_cmd_sent = -math.inf
         self._rates_checked = -math.inf
         self.blocking_work = False   # set by a tick that did blocking setup (preflight)
 
@@ -193,24 +196,29 @@ class Companion:
     # -- preflight ---------------------------------------------------------------------------
     def preflight(self) -> VehicleSetup:
         """Read and check the vehicle's parameters (blocking, outside ACTIVE only)."""
-        names = list(PARAMS_TO_READ) + ["SYSID_MYGCS"]
-        got = self.link.read_params(names, timeout=3.0,
+        extra = [f"SERVO{s}_FUNCTION" for s in range(9, 17)]
+        got = self.link.read_params(list(PARAMS_TO_READ), timeout=3.0, any_of=GCS_SYSID_NAMES,
                                     on_message=lambda m: self._handle(m, self.clock()))
-        if "SYSID_MYGCS" not in got:
-            got.update(self.link.read_params(["MAV_GCS_SYSID"], timeout=2.0))
+        got.update(self.link.read_params(extra, timeout=0.6, retries=1))   # best effort
         missing = [n for n in PARAMS_TO_READ if n not in got]
         if missing:
             raise PreflightIncomplete(f"preflight: the vehicle did not answer for parameter {missing[0]}")
         setup = check_vehicle(got, source_system=self.cfg.source_system, output=self.cfg.output)
         for w in setup.warnings:
             log.warning("preflight: %s", w)
+        if self.cfg.output == "passthrough":
+            for sv in range(9, 17):
+                fn = got.get(f"SERVO{sv}_FUNCTION")
+                if fn is not None and 59 <= int(fn) <= 66:
+                    log.warning("preflight: SERVO%d_FUNCTION = %d (RCIN%d): that output will follow "
+                                "thruster %d's PWM while engaged", sv, int(fn), int(fn) - 50, int(fn) - 58)
         needs_restore = {f"SERVO{s}_FUNCTION": float(fn) for s, fn in setup.original_functions.items()
                          if got.get(f"SERVO{s}_FUNCTION") != float(fn)}
         if needs_restore:
             log.warning("preflight: restoring SERVO functions left in passthrough: %s", needs_restore)
             if not self.link.write_params(needs_restore, timeout=self.cfg.param_timeout * 2):
-                raise PreflightError("preflight: could not restore the SERVO functions: "
-                                     "run rov-companion restore-vehicle")
+                raise PreflightIncomplete("preflight: the SERVO functions left in passthrough "
+                                          "were not confirmed restored")
         self.setup = setup
         dirs = setup.motor_directions
         self.allocator = Allocator(self.thrusters.with_directions(dirs))
@@ -278,8 +286,10 @@ class Companion:
             pos_age < self.cfg.stale_after or not self.estimator.has_position)
         if mode is not Mode.ACTIVE and not self.rates_ok(now):
             fresh = False      # do not engage on telemetry slower than requested
+        # ACTIVE: the armed state only comes with the 1 Hz heartbeat, so be quicker (2 missed)
+        hb_limit = min(self.cfg.heartbeat_timeout, 2.5) if mode is Mode.ACTIVE else self.cfg.heartbeat_timeout
         return Inputs(
-            link_alive=self.link.is_open and self.link.heartbeat_age(now) < self.cfg.heartbeat_timeout,
+            link_alive=self.link.is_open and self.link.heartbeat_age(now) < hb_limit,
             preflight_done=self.setup is not None,
             armed=self.armed,
             engage_requested=self._engage_requested(mode),
@@ -292,7 +302,26 @@ class Companion:
 
     # -- the tick ----------------------------------------------------------------------------
     def tick(self, now: float | None = None) -> TickReport:
+        """One tick. A refusal (PreflightError) propagates; any other exception holds neutral."""
         now = self.clock() if now is None else now
+        try:
+            return self._tick(now)
+        except PreflightError:
+            raise
+        except Exception as exc:  # a bug or a dead socket must not leave the last PWM standing
+            log.exception("tick failed (%s): holding neutral, releasing", exc)
+            self.counters.tick_errors += 1
+            self._controller_ok = False
+            pwm = None
+            if self.output is not None and (self.output.in_passthrough or self.output.ready):
+                try:
+                    self.output.neutral()
+                    pwm = NEUTRAL8.copy()
+                except Exception:  # the link itself is broken: RC_OVERRIDE_TIME will drop it
+                    log.exception("could not send neutral")
+            return TickReport(now, self.supervisor.mode, pwm=pwm)
+
+    def _tick(self, now: float) -> TickReport:
         t_start = time.perf_counter()
         self.counters.ticks += 1
         self._ensure_link(now)
@@ -325,14 +354,23 @@ class Companion:
         if mode is Mode.RELEASING:
             if not self._releasing:
                 self._releasing = True
+                self._release_started = now
                 cause = sup.release_cause
                 self.counters.releases[cause] = self.counters.releases.get(cause, 0) + 1
                 if self.output is not None:
                     self.output.begin_release(now)
-            done = self.output.release_step(now) if self.output is not None else True
+            may_restore = self._safe_mode_step(now, sup.release_cause)
+            done = self.output.release_step(now, may_restore) if self.output is not None else True
             report.pwm = NEUTRAL8.copy() if self.output is not None and self.output.sent else None
+            timeout = 3 * self.cfg.param_timeout + self.cfg.neutral_ticks * self.cfg.period + 1.5
             if done:
                 inputs.release_done = True
+            elif not self.link.is_open or now - self._release_started > timeout:
+                inputs.release_abandoned = True
+                log.error("release: SERVO functions not confirmed within %.1f s (link %s): they will be "
+                          "restored at the next preflight, or run rov-companion restore-vehicle",
+                          timeout, "open" if self.link.is_open else "closed")
+            if done or inputs.release_abandoned:
                 mode = sup.update(inputs)
                 report.mode = mode
                 self._releasing = False
@@ -353,11 +391,29 @@ class Companion:
             self.telemetry.log_tick(self, report)
         return report
 
+    def _safe_mode_step(self, now: float, cause: str) -> bool:
+        """Before the SERVO functions go back, put the vehicle in ``output.release_mode``.
+
+        After a fault or a stop the vehicle is still in the engage mode (GUIDED), whose own
+        controller would fly back to its stale target the moment the motors are ArduSub's again;
+        MANUAL with no pilot input is neutral. A pilot's mode change or a disarm is respected.
+        Returns True once the restore may go ahead (mode confirmed, or 2 s without it).
+        """
+        if cause in ("pilot mode change", "disarmed") or self.vehicle_mode in (None, self.cfg.release_mode):
+            return True
+        if now - self._release_started > 2.0:
+            return True
+        if now - self._mode_cmd_sent >= 0.5:
+            self._mode_cmd_sent = now
+            self.link.command(176, 1, self.cfg.release_mode)     # MAV_CMD_DO_SET_MODE, custom mode
+        return False
+
     def _engage(self, now: float, x: np.ndarray) -> None:
         """Engage: ask the output for control; the mission starts once the output is ready."""
         self._engaged_mode = self.vehicle_mode
         self._engage_used = True
         self._reboots_at_engage = self.estimator.reboots
+        self._origin = x[:3].copy()      # the radius limit is measured from here from the first tick
         self._controller_ok = True
         self._failed_solves = 0
         self._mission_started = False
@@ -407,16 +463,17 @@ class Companion:
             return self._fail(now, x, report, f"controller raised {type(exc).__name__}: {exc}")
         report.result = result
         if not result.ok:
-            # a failed solve is never applied; the shifted previous plan may bridge a few ticks
-            self.counters.solver_failures += 1
-            self._failed_solves += 1
+            # a failed solve is never applied; the shifted previous plan may bridge a few solves
+            if result.solved:
+                self.counters.solver_failures += 1
+                self._failed_solves += 1
             has_plan = self.controller.nmpc.fallback(t) is not None
             if not has_plan or self._failed_solves > self.cfg.max_failed_solves:
                 return self._fail(now, x, report, f"solver status {result.status} "
                                   f"({self._failed_solves} in a row, plan {'left' if has_plan else 'none'})")
             log.warning("solver status %s: flying the shifted previous plan (%d in a row)",
                         result.status, self._failed_solves)
-        else:
+        elif result.solved:
             self._failed_solves = 0
         if not np.all(np.isfinite(result.tau)):
             self.counters.nonfinite += 1

@@ -38,6 +38,7 @@ class CompanionConfig:
     neutral_ticks: int
     param_timeout: float
     engage_mode: int
+    release_mode: int
     max_depth: float
     min_depth: float
     max_radius: float
@@ -71,7 +72,7 @@ def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **ove
                "heartbeat_timeout", "reconnect_period"])
     tel.only(["attitude_hz", "position_hz", "servo_hz", "stale_after"])
     loop.only(["rate_hz"])
-    out.only(["mode", "neutral_ticks", "param_timeout"])
+    out.only(["mode", "neutral_ticks", "param_timeout", "release_mode"])
     eng.only(["mode"])
     lim.only(["max_depth", "min_depth", "max_radius", "max_tilt"])
     mis.only(["trajectory", "placement", "duration", "waypoints"])
@@ -101,6 +102,7 @@ def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **ove
         output=out.choice("mode", ["passthrough", "mixer"], "passthrough"),
         neutral_ticks=out.integer("neutral_ticks", 1, 100, 3),
         param_timeout=out.number("param_timeout", 0.2, 30.0, 2.0),
+        release_mode=ARDUSUB_MODES[out.choice("release_mode", sorted(ARDUSUB_MODES), "MANUAL")],
         engage_mode=ARDUSUB_MODES[mode_name],
         max_depth=lim.number("max_depth", 0.0, 300.0, 100.0),
         min_depth=lim.number("min_depth", -10.0, 300.0, -0.5),

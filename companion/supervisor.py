@@ -57,6 +57,7 @@ class Inputs:
     limit_reason: str = ""
     stop_requested: bool = False
     release_done: bool = False       # neutral sent and SERVO functions restored
+    release_abandoned: bool = False  # the link is closed or the restore timed out: give up here
 
 
 @dataclass
@@ -113,13 +114,17 @@ class Supervisor:
                 self._release(cause)
             return self.mode
         if m is Mode.RELEASING:
-            if i.release_done or not i.link_alive:
-                if not i.link_alive:
-                    self._go(Mode.WAIT_LINK, f"released ({self.release_cause}); link lost")
-                elif self.release_cause in OPERATOR_CAUSES:
+            # Keep releasing (neutral, restore the SERVO functions) while the socket is open,
+            # even without heartbeats: PARAM_VALUE may still get through. Only a closed link or
+            # a timed-out restore abandons it (the next preflight then restores).
+            if i.release_done:
+                if self.release_cause in OPERATOR_CAUSES:
                     self._go(Mode.STANDBY, f"released ({self.release_cause})")
                 else:
                     self._go(Mode.FAILSAFE, f"released after fault: {self.release_cause}")
+                self._request_seen_idle = False
+            elif i.release_abandoned:
+                self._go(Mode.WAIT_LINK, f"release of ({self.release_cause}) abandoned: link lost")
                 self._request_seen_idle = False
             return self.mode
         if not i.link_alive:

@@ -22,6 +22,8 @@ output:
   mode: passthrough             # passthrough (SERVO1..8 -> RCIN9..16, channels 9-16) or mixer (channels 1-6)
   neutral_ticks: 3              # neutral frames sent before the SERVO functions are restored
   param_timeout: 2.0            # s to see PARAM_VALUE confirm a SERVOn_FUNCTION change
+  release_mode: MANUAL          # after a fault or stop, switch to this before ArduSub gets the motors
+                                # back (GUIDED would fly to its stale target; MANUAL without sticks is neutral)
 engage:
   mode: GUIDED                  # the pilot engages the companion by selecting this ArduSub mode [5]
 limits:

@@ -92,6 +92,10 @@ def test_release_causes_end_neutral_and_restored(cause):
         assert f.companion.supervisor.release_cause == cause
         assert time_to_neutral(f, start) <= bound + 1e-9
         assert f.servo_functions() == MOTORS
+        if cause in ("stale telemetry", "stop requested"):
+            # not the pilot's decision: the vehicle is left in MANUAL (neutral without sticks),
+            # not in GUIDED, whose own controller would fly to its stale target
+            assert f.emu.snapshot().mode == MANUAL
         f.step(5)
         # never resumes by itself
         assert f.companion.supervisor.mode is not Mode.ACTIVE
@@ -101,7 +105,7 @@ def _fake_failure(kind):
     def step(t, x):
         z = np.zeros(6)
         if kind == "solver":
-            return ControlResult(z, z, z, z, False, "Maximum_Iterations_Exceeded", 1.0)
+            return ControlResult(z, z, z, z, False, "Maximum_Iterations_Exceeded", 1.0, solved=True)
         if kind == "nan":
             return ControlResult(np.full(6, np.nan), z, z, z, True, "Solve_Succeeded", 1.0)
         raise RuntimeError("CasADi crashed")
@@ -139,7 +143,7 @@ def test_single_failed_solve_is_bridged_by_the_previous_plan():
             res = real_step(t, x)          # keeps the plan and L1 going
             if calls["n"] == 1:
                 return ControlResult(res.tau, res.tau_b, res.tau_l1, res.sigma_hat, False,
-                                     "Maximum_Iterations_Exceeded", res.solve_ms)
+                                     "Maximum_Iterations_Exceeded", res.solve_ms, solved=True)
             return res
 
         f.companion.controller.step = flaky
@@ -173,6 +177,31 @@ def test_heartbeat_loss_releases():
         f.run_until(lambda r: r.mode is not Mode.ACTIVE, 4.0)
         assert f.companion.supervisor.release_cause == "heartbeat lost"
         assert all_neutral(f.companion.output.last_pwm)
+        # the socket is still open: the release goes on and the SERVO functions come back
+        f.run_until(lambda r: not f.companion.output.in_passthrough, 5.0)
+        assert f.servo_functions() == MOTORS
+
+
+def test_exception_inside_the_tick_holds_neutral():
+    with flight() as f:
+        engage(f)
+
+        def broken(pwm):
+            raise RuntimeError("allocation bug")
+
+        f.companion.allocator.wrench_to_pwm = broken
+        rep = f.step()
+        assert all_neutral(rep.pwm) and f.companion.counters.tick_errors >= 1
+        f.run_until(lambda r: r.mode is Mode.FAILSAFE, 3.0)
+        assert f.servo_functions() == MOTORS
+
+
+def test_engage_far_from_the_local_origin():
+    """The radius limit is measured from the engage point from the first ACTIVE tick."""
+    with flight(emulator=dict(x0=[250.0, 0.0, 5.0] + [0.0] * 9)) as f:
+        engage(f)
+        f.step(20)
+        assert f.companion.supervisor.mode is Mode.ACTIVE
 
 
 def test_disarmed_passthrough_vehicle_gets_only_neutral():

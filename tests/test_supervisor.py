@@ -81,6 +81,8 @@ def test_heartbeat_loss_goes_to_wait_link_and_needs_fresh_engage():
     s.update(healthy(link_alive=False))
     assert s.mode is Mode.RELEASING and s.release_cause == "heartbeat lost"
     s.update(healthy(link_alive=False))
+    assert s.mode is Mode.RELEASING          # keeps releasing while the socket is open
+    s.update(healthy(link_alive=False, release_abandoned=True))
     assert s.mode is Mode.WAIT_LINK
     s.update(healthy())                 # heartbeat back -> PREFLIGHT
     assert s.mode is Mode.PREFLIGHT

@@ -1,10 +1,12 @@
 """``rov-bench loop``: the companion's real-time loop against rov-sitl (own process), real time.
 
 Measures, while the companion is ACTIVE on the sine: tick start lateness against its deadline
-(period jitter), the spread of tick-to-tick intervals, overruns, the tick's own duration, and the
+(period jitter), the spread of tick-to-tick intervals, overruns, the tick's own duration (wall
+and CPU time: the difference is time the process was not running), and the
 latency from reading telemetry (start of the tick, when ATTITUDE/LOCAL_POSITION_NED are taken
 from the socket) to the override handed to the socket. Targets (issue 6): zero overruns at
-20 Hz, p99 latency under 5 ms.
+20 Hz, p99 latency under 5 ms. First it measures an empty sleep loop at the same period: the
+wake-up lateness the machine itself imposes (on a shared VM it is not zero).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +36,19 @@ def _stats(ms: np.ndarray) -> dict[str, float]:
     return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
 
 
+def _idle_sleep_lateness(period: float, ticks: int) -> np.ndarray:
+    """How late an empty sleep-until-deadline loop wakes on this machine (the platform's floor)."""
+    late = []
+    start = time.monotonic()
+    for k in range(ticks):
+        deadline = start + k * period
+        now = time.monotonic()
+        if now < deadline:
+            time.sleep(deadline - now)
+        late.append((time.monotonic() - deadline) * 1e3)
+    return np.array(late)
+
+
 def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MAVLINK20", "1")
     from companion.loop import RateLoop
@@ -43,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
     from sitl.testing import MavClient
 
     overrides = dict(rate_hz=args.rate, controller_preset=args.preset)
+    idle = _idle_sleep_lateness(period=1.0 / (args.rate or 20.0), ticks=100)
     load_companion_config("companion.yaml", **overrides)
     with sitl_process(scenario=args.scenario, duration=args.duration + 120) as (_proc, url):
         cfg = load_companion_config("companion.yaml", connect=url, **overrides)
@@ -51,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
         latency: list[float] = []
         starts: list[float] = []
         solve: list[float] = []
+        cpu: list[float] = []
         active_since: list[float] = []
         with MavClient(int(url.rsplit(":", 1)[1]), source_system=250) as gcs:
             gcs.wait("HEARTBEAT")
@@ -58,7 +76,9 @@ def run(args: argparse.Namespace) -> int:
             loop: RateLoop
 
             def tick(now: float) -> None:
+                c0 = time.thread_time()
                 rep = comp.tick(now)
+                cpu_ms = (time.thread_time() - c0) * 1e3
                 if comp.blocking_work:
                     comp.blocking_work = False
                     loop.resync()
@@ -71,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
                     if rep.latency_ms is not None:
                         latency.append(rep.latency_ms)
                     durations.append(rep.tick_ms)
+                    cpu.append(cpu_ms)
                     if rep.result is not None and rep.result.solved:
                         solve.append(rep.result.solve_ms)
                     if now - active_since[0] >= args.duration:
@@ -91,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
         "start_lateness_ms": _stats(lat_all),
         "interval_ms": {**_stats(intervals), "std": float(intervals.std()) if intervals.size else float("nan")},
         "tick_ms": _stats(np.array(durations)),
+        "tick_cpu_ms": _stats(np.array(cpu)),
+        "idle_sleep_lateness_ms": _stats(idle),
         "latency_ms": _stats(np.array(latency)),
         "solve_ms": _stats(np.array(solve)),
         "solver_failures": comp.counters.solver_failures,
@@ -98,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
     }
     print(f"rov-bench loop: {result['ticks']} ticks ACTIVE at {cfg.rate_hz:g} Hz ({result['preset']}, "
           f"{result['solver']}), overruns {result['overruns']}")
-    for key in ("start_lateness_ms", "interval_ms", "tick_ms", "latency_ms", "solve_ms"):
+    for key in ("idle_sleep_lateness_ms", "start_lateness_ms", "interval_ms", "tick_ms", "tick_cpu_ms",
+                "latency_ms", "solve_ms"):
         s = result[key]
         print(f"  {key:18s} median {s['median']:8.3f}  p99 {s['p99']:8.3f}  max {s['max']:8.3f}")
     ok = result["overruns"] == 0 and result["latency_ms"]["p99"] < 5.0

@@ -46,6 +46,8 @@ from typing import Any, Callable, Iterator
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
+from sitl.server import close_quietly  # noqa: E402
+
 __all__ = ["FaultSpec", "FaultStats", "FrameSplitter", "FaultChannel", "FaultProxy",
            "UdpFaultProxy", "Tamper", "bad_telemetry", "build_frame", "mutate_frame",
            "random_frames", "frame_message", "proxied_flight", "ProxiedFlight", "UP", "DOWN"]
@@ -514,16 +516,7 @@ class FaultProxy:
                 for sess in list(self.sessions):
                     self._close(sess, "proxy stopped")
                 self._cv.notify_all()
-            for s in (self.sock, self._wake_r, self._wake_w):
-                if s is not None:
-                    try:
-                        s.close()
-                    except OSError:
-                        pass
-            try:
-                self.sel.close()
-            except (OSError, ValueError):
-                pass
+            close_quietly(self.sel, self.sock, self._wake_r, self._wake_w)
 
     def _accept(self) -> None:
         assert self.sock is not None

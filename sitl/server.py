@@ -36,7 +36,23 @@ from companion.config import ConfigError  # noqa: E402
 from companion.signing import RADIO_STATUS_ID, SigningKey, apply_signing, refused_counts  # noqa: E402
 
 __all__ = ["Endpoint", "parse_endpoint", "StreamScheduler", "Peer", "Link", "Server",
-           "RealTimePacer", "NetConfig", "mavlink2"]
+           "RealTimePacer", "NetConfig", "mavlink2", "close_quietly"]
+
+
+def close_quietly(selector: selectors.BaseSelector | None, *socks: socket.socket | None) -> None:
+    """Close sockets and a selector on the way out, ignoring ones that are already gone."""
+    for sk in socks:
+        if sk is not None:
+            try:
+                sk.close()
+            except OSError:
+                pass
+    if selector is not None:
+        try:
+            selector.close()
+        except (OSError, ValueError):
+            pass
+
 
 log = logging.getLogger(__name__)
 
@@ -357,15 +373,7 @@ class Server:
                     pass
                 link.sock.close()
                 link.sock = None
-        for s in (self._wake_r, self._wake_w):
-            try:
-                s.close()
-            except OSError:
-                pass
-        try:
-            self.sel.close()
-        except (OSError, ValueError):
-            pass
+        close_quietly(self.sel, self._wake_r, self._wake_w)
 
     def wake(self) -> None:
         """Interrupt a :meth:`poll` waiting in another thread."""

@@ -248,6 +248,9 @@ class Companion:
         vm = self.vehicle_mode
         if self.engage_now:
             if mode is Mode.STANDBY and not self._engage_used:
+                if not self.armed:               # --engage-now asks once the vehicle is armed
+                    self._engage_latched = False
+                    return False
                 if self._engage_latched:
                     return True
                 self._engage_latched = True     # absent this tick, present from the next
@@ -494,9 +497,9 @@ class Companion:
     def shutdown(self, timeout: float = 3.0) -> None:
         """Release (neutral, restore the SERVO functions) before exiting; bounded in time."""
         self.stop_requested = True
-        deadline = self.clock() + timeout
+        deadline = time.monotonic() + timeout      # wall clock: an injected clock may stand still
         period = self.cfg.period
-        while self.clock() < deadline:
+        while time.monotonic() < deadline:
             rep = self.tick()
             if rep.mode not in (Mode.ACTIVE, Mode.RELEASING) and \
                     (self.output is None or not self.output.in_passthrough):

@@ -140,12 +140,17 @@ class Supervisor:
             return self.mode
         if m is Mode.FAILSAFE:
             if not i.engage_requested or not i.armed:
-                self._request_seen_idle = True   # the request is absent right now
+                # a disarm clears the failsafe, but only leaving the engage mode re-arms the edge
+                self._request_seen_idle = not i.engage_requested
                 self._go(Mode.STANDBY, "operator cleared the failsafe")
             return self.mode
-        # STANDBY: engage only on a request that was absent at some tick while in STANDBY
-        if not (i.engage_requested and i.armed):
+        # STANDBY: engage only on the pilot *selecting* the engage mode while armed: the mode must
+        # have been absent at some tick in STANDBY. Arming while already in it is not an engage.
+        if not i.engage_requested:
             self._request_seen_idle = True
+            return self.mode
+        if not i.armed:
+            self._request_seen_idle = False      # selected while disarmed: not an engage either
             return self.mode
         if not self._request_seen_idle:
             return self.mode

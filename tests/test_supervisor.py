@@ -112,3 +112,27 @@ def test_no_position_refuses_engage():
     s.update(healthy(position_available=False))
     assert s.mode is Mode.STANDBY
     assert all(r for _, _, r in s.transitions)
+
+
+def test_arming_while_already_in_the_engage_mode_is_not_an_engage():
+    s = Supervisor()
+    to_standby(s)
+    s.update(healthy(engage_requested=False, armed=False))
+    s.update(healthy(armed=False))          # pilot selects GUIDED while disarmed
+    s.update(healthy())                     # ... then arms
+    assert s.mode is Mode.STANDBY
+    s.update(healthy(engage_requested=False))
+    s.update(healthy())                     # selects GUIDED again, armed: engage
+    assert s.mode is Mode.ACTIVE
+
+
+def test_failsafe_cleared_by_disarm_needs_a_new_selection():
+    s = Supervisor()
+    engage(s)
+    s.update(healthy(telemetry_fresh=False))
+    s.update(healthy(release_done=True))
+    assert s.mode is Mode.FAILSAFE
+    s.update(healthy(armed=False))          # e.g. ArduSub's failsafe disarms, still in GUIDED
+    assert s.mode is Mode.STANDBY
+    s.update(healthy())                     # re-armed in GUIDED: not an engage
+    assert s.mode is Mode.STANDBY

@@ -429,8 +429,14 @@ class RtiBackend:
         xs, us = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
         xn = F(xs, us, ca.DM.zeros(3))
         lin = ca.Function("rti_lin", [xs, us], [xn, ca.jacobian(xn, xs), ca.jacobian(xn, us)])
-        Xb, Ub = ca.MX.sym("Xb", NX, N + 1), ca.MX.sym("Ub", NU, N)
-        XR, UR = ca.MX.sym("XR", NX, N + 1), ca.MX.sym("UR", NU, N)
+        # the data function reads the OCP's own w and p vectors (no reshaping in Python) and
+        # returns everything the QP needs, the bounds with x_0 pinned included
+        wv, pv = ca.MX.sym("w", ocp.nw), ca.MX.sym("p", ocp.np)
+        Xb = ca.reshape(wv[: NX * (N + 1)], NX, N + 1)
+        Ub = ca.reshape(wv[NX * (N + 1):], NU, N)
+        o = NX + NX * (N + 1)
+        XR = ca.reshape(pv[NX:o], NX, N + 1)
+        UR = ca.reshape(pv[o:o + NU * N], NU, N)
         Fk, Ak, Bk = lin.map(N)(Xb[:, :N], Ub)
         rows, rhs = [], []
         for k in range(N):
@@ -449,8 +455,14 @@ class RtiBackend:
         for k in range(N):
             g += [-2 * ca.DM(Qs) @ XR[:, k], -2 * ca.DM(R) @ UR[:, k]]
         g.append(-2 * ca.DM(P) @ XR[:, N])
-        data = ca.Function("rti_qp_data", [Xb, Ub, XR, UR],
-                           [ca.vertcat(*rows), ca.vertcat(*rhs), ca.vertcat(*g)])
+        w_of_z = np.argsort(self._z_of_w)
+        big = 1e8  # HPIPM takes no infinities
+        lbz = np.maximum(ocp.lbw[w_of_z], -big)
+        ubz = np.minimum(ocp.ubw[w_of_z], big)
+        x0 = pv[:NX]   # z starts with x_0 (self._ix0 == 0..NX-1)
+        data = ca.Function("rti_qp_data", [wv, pv],
+                           [ca.vertcat(*rows), ca.vertcat(*rhs), ca.vertcat(*g),
+                            ca.vertcat(x0, ca.DM(lbz[NX:])), ca.vertcat(x0, ca.DM(ubz[NX:]))])
         self.build_info = {"compiled": False, "cached": False, "compile_s": 0.0, "path": ""}
         if compile:
             self._data, self.build_info = compiled(data)
@@ -467,37 +479,58 @@ class RtiBackend:
             "error_on_fail": False, "print_time": False,
             "hpipm": {"mode": "speed_abs", "iter_max": 50, "warm_start": 0},
         })
-        w_of_z = np.argsort(self._z_of_w)
-        big = 1e8  # HPIPM takes no infinities
-        self._lbz = np.maximum(ocp.lbw[w_of_z], -big)
-        self._ubz = np.minimum(ocp.ubw[w_of_z], big)
+        self._lbz, self._ubz = lbz, ubz
+        self._bind_buffers()
+
+    def _bind_buffers(self) -> None:
+        """Preallocated numpy arrays bound to both functions through ``Function.buffer`` (no
+        DM conversion per call): the data function writes straight into the QP's inputs."""
+        d, qp = self._data, self._qp
+        self._d_in = [np.zeros(d.nnz_in(i)) for i in range(d.n_in())]
+        self._d_out = [np.zeros(d.nnz_out(i)) for i in range(d.n_out())]
+        self._d_buf, self._d_eval = d.buffer()
+        for i, a in enumerate(self._d_in):
+            self._d_buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._d_out):
+            self._d_buf.set_res(i, memoryview(a))
+        A, b, g, lbz, ubz = self._d_out
+        feed = {"h": np.array(self._H.nonzeros(), dtype=float), "g": g, "a": A, "lba": b,
+                "uba": b, "lbx": lbz, "ubx": ubz}
+        self._q_in = [feed.get(name, np.zeros(qp.nnz_in(i)))
+                      for i, name in enumerate(qp.name_in())]
+        self._q_out = [np.zeros(qp.nnz_out(i)) for i in range(qp.n_out())]
+        self._q_x = self._q_out[0]
+        self._q_buf, self._q_eval = qp.buffer()
+        for i, a in enumerate(self._q_in):
+            self._q_buf.set_arg(i, memoryview(a))
+        # the conic's evaluation consumes its result pointers (CasADi 3.8.2: a second call
+        # with the same binding leaves the outputs untouched), so they are bound per call
+        self._q_views = [(i, memoryview(a)) for i, a in enumerate(self._q_out)]
 
     def solve(self, p: np.ndarray, w0: np.ndarray, lam_w: np.ndarray | None,
               lam_g: np.ndarray | None) -> BackendResult:
-        ocp, cfg, N = self.ocp, self.ocp.cfg, self.ocp.N
-        x0 = p[:NX]
-        o = NX + NX * (N + 1)
-        XR = p[NX:o].reshape(N + 1, NX).T
-        UR = p[o:o + NU * N].reshape(N, NU).T
+        cfg = self.ocp.cfg
         cold = lam_w is None
         iters = cfg.max_iter if cold else cfg.sqp_iterations
-        lbz, ubz = self._lbz.copy(), self._ubz.copy()
-        lbz[self._ix0] = x0
-        ubz[self._ix0] = x0
+        w_in, p_in = self._d_in
+        p_in[:] = p
         w = w0.copy()
+        zx = self._q_x
         t0 = time.perf_counter()
         status, done = "not run", 0
         for it in range(iters):
-            X, U = ocp.split(w)
-            A, b, g = self._data(X.T, U.T, XR, UR)
-            sol = self._qp(h=self._H, g=g, a=A, lba=b, uba=b, lbx=lbz, ubx=ubz)
-            st = self._qp.stats()
+            w_in[:] = w
+            self._d_eval()
+            for i, v in self._q_views:
+                self._q_buf.set_res(i, v)
+            self._q_eval()
+            st = self._q_buf.stats()
             done = it + 1
             if not st.get("success", False):
                 status = f"QP failed: {st.get('return_status', 'unknown')}"
                 return BackendResult(w, None, None, False, status, done, math.nan)
-            w_new = np.array(sol["x"]).ravel()[self._z_of_w]
-            step = float(np.max(np.abs(w_new - w)))
+            w_new = zx[self._z_of_w]
+            step = float(np.max(np.abs(w_new - w))) if cold else 0.0
             w = w_new
             status = "RTI step" if not cold else "SQP converged"
             if cold and step < _COLD_STEP_TOL:

@@ -30,8 +30,8 @@ import numpy as np
 from companion.config import ConfigError, read_yaml
 from companion.l1 import L1Adaptive, L1Config, parse_l1_config
 from companion.model import NU, NX, Vehicle, inverse_dynamics, load_vehicle
-from companion.nmpc import NMPC, OCP, NMPCConfig, RtiBackend, parse_nmpc_config
-from companion.reference import Trajectory
+from companion.nmpc import NMPC, OCP, FastCall, NMPCConfig, RtiBackend, parse_nmpc_config
+from companion.reference import HoldAfter, Reference, Trajectory
 
 __all__ = ["ControllerConfig", "ControlResult", "TrackingController", "load_controller_config",
            "preset_names", "build_controller_code", "CONTROLLER_FILE"]
@@ -91,6 +91,55 @@ class ControlResult:
     solved: bool = False     # this tick ran the NMPC
 
 
+class _AxesState:
+    """:meth:`Reference.state` of a :class:`Trajectory` (optionally inside a
+    :class:`HoldAfter`) for all three axes at once: the same arithmetic as
+    :meth:`companion.reference.Axis.derivs`, in the same order, so the numbers are identical,
+    without the per-axis Python loop (this runs on every NMPC solve)."""
+
+    def __init__(self, traj: Trajectory, t_end: float | None) -> None:
+        ax = traj.axes
+        self.omega = np.array([a.omega for a in ax], dtype=float)
+        self.offset = np.array([a.offset for a in ax], dtype=float)
+        self.rate = np.array([a.rate for a in ax], dtype=float)
+        self.is_sin = np.array([a.fn == "sin" for a in ax])
+        # coefficients as Axis.derivs forms them: amp, amp*omega | -amp*omega, -amp*omega**2
+        self.k_p = np.array([a.amp for a in ax], dtype=float)
+        self.k_v = np.array([a.amp * a.omega if a.fn == "sin" else -a.amp * a.omega for a in ax])
+        self.k_a = np.array([-a.amp * a.omega ** 2 for a in ax])
+        self.origin = np.asarray(traj.origin, dtype=float)
+        self.t_end = t_end
+
+    @staticmethod
+    def of(ref: Reference) -> "_AxesState | None":
+        if type(ref) is Trajectory:
+            return _AxesState(ref, None)
+        if type(ref) is HoldAfter and type(ref.inner) is Trajectory:
+            return _AxesState(ref.inner, float(ref.t_end))
+        return None
+
+    def state(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tt = t if self.t_end is None else np.minimum(t, self.t_end)
+        tc = tt[:, None]
+        wt = self.omega * tc
+        s, c = np.sin(wt), np.cos(wt)
+        fp = np.where(self.is_sin, s, c)          # the function itself
+        fv = np.where(self.is_sin, c, s)          # what its derivative is made of
+        p = self.offset + self.rate * tc + self.k_p * fp + self.origin
+        v = self.rate + self.k_v * fv
+        a = self.k_a * fp
+        if self.t_end is not None:
+            after = (t > self.t_end)[:, None]
+            v, a = np.where(after, 0.0, v), np.where(after, 0.0, a)
+        n = t.shape[0]
+        x = np.zeros((n, NX))
+        x[:, 0:3] = p
+        x[:, 6:9] = v
+        nu_dot = np.zeros((n, NU))
+        nu_dot[:, 0:3] = a
+        return x, nu_dot
+
+
 class TrackingController:
     """NMPC (+ L1 when ``use_l1``) tracking ``trajectory`` on the controller's model ``vehicle``."""
 
@@ -103,9 +152,10 @@ class TrackingController:
         self.nmpc = NMPC(vehicle, config.nmpc)
         self.tau_max = np.array(config.nmpc.tau_max)
         self.l1 = L1Adaptive(vehicle, config.l1, config.control_dt, self.tau_max)
-        self._tau_id = inverse_dynamics(vehicle).map(config.nmpc.N)
+        self._tau_id = FastCall(inverse_dynamics(vehicle).map(config.nmpc.N))  # v_c = 0
         self._node_offsets = config.nmpc.dt * np.arange(config.nmpc.N + 1)
-        self._zeros_vc = np.zeros((3, config.nmpc.N))
+        self._ref_for: Reference | None = None
+        self._ref_fast: _AxesState | None = None
         self.reset(np.concatenate([trajectory.eta0, np.zeros(6)]))
 
     def reset(self, x0: np.ndarray) -> None:
@@ -118,10 +168,21 @@ class TrackingController:
 
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Reference states at the NMPC nodes (N+1, 12) and reference inputs (N, 6)."""
-        x_ref, nu_dot = self.trajectory.state(t + self._node_offsets)
+        if self.trajectory is not self._ref_for:
+            self._ref_for, self._ref_fast = self.trajectory, _AxesState.of(self.trajectory)
+        ts = t + self._node_offsets
+        if self._ref_fast is not None:
+            x_ref, nu_dot = self._ref_fast.state(ts)
+        else:
+            x_ref, nu_dot = self.trajectory.state(ts)
         N = self.config.nmpc.N
         if self.config.nmpc.input_cost == "feedforward":
-            tau_ref = np.array(self._tau_id(x_ref[:N].T, nu_dot[:N].T, self._zeros_vc)).T
+            # the map's (12, N) and (6, N) inputs, column-major, are the rows of x_ref, nu_dot
+            xa, na, _ = self._tau_id.args
+            xa[:] = x_ref[:N].ravel()
+            na[:] = nu_dot[:N].ravel()
+            self._tau_id()
+            tau_ref = self._tau_id.res[0].reshape(N, NU).copy()
         else:
             tau_ref = np.zeros((N, NU))
         return x_ref, tau_ref

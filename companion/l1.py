@@ -45,6 +45,7 @@ import numpy as np
 
 from companion.config import Section
 from companion.model import NU, Vehicle, dynamics, mass_matrix
+from companion.nmpc import FastCall
 
 __all__ = ["L1Config", "L1Adaptive", "parse_l1_config"]
 
@@ -82,7 +83,7 @@ class L1Adaptive:
         self.cfg = cfg
         self.dt = float(dt)
         self._f = dynamics(vehicle)
-        self._zero_vc = np.zeros(3)
+        self._fcall = FastCall(self._f)     # v_c input left at zero: the model without current
         M = mass_matrix(vehicle)
         a = np.array(cfg.A_s, dtype=float)
         self.expA = np.exp(a * self.dt)                 # e^{A_s Ts}, diagonal
@@ -113,6 +114,9 @@ class L1Adaptive:
         """Advance the predictor over one sample with the applied (saturated) wrench."""
         x = np.asarray(x, dtype=float).ravel()
         V = x[6:12]
-        u = np.asarray(tau_applied, dtype=float).ravel() + self.sigma_hat
-        nu_dot = np.asarray(self._f(x, u, self._zero_vc)).ravel()[6:12]
+        fx, fu, _ = self._fcall.args
+        fx[:] = x
+        np.add(np.asarray(tau_applied, dtype=float).ravel(), self.sigma_hat, out=fu)
+        self._fcall()
+        nu_dot = self._fcall.res[0][6:12]
         self.V_hat = V + self.expA * (self.V_hat - V) + self.Phi * nu_dot

@@ -62,6 +62,7 @@ from companion.model import NU, NX, Vehicle, rk4
 
 __all__ = ["NMPCConfig", "NMPCResult", "NMPC", "OCP", "IpoptBackend", "RtiBackend", "BACKENDS",
            "parse_nmpc_config", "riccati_terminal", "shooting_step", "compiled", "cache_dir",
+           "FastCall",
            "STATE_NAMES"]
 
 log = logging.getLogger(__name__)
@@ -389,6 +390,43 @@ def compiled(fn: ca.Function, *, flags: tuple[str, ...] = ("-O1",),
     return ca.external(fn.name(), str(so)), info
 
 
+class FastCall:
+    """``fn`` evaluated through ``Function.buffer`` on preallocated numpy arrays, without the
+    DM conversions of an ordinary call: fill ``args[i]`` in place (the input's nonzeros,
+    column-major), call, read ``res[i]``. ``args`` may be replaced by :meth:`bind_arg` (e.g. by
+    another FastCall's result array). Not reentrant: one evaluation at a time per instance.
+    """
+
+    def __init__(self, fn: ca.Function) -> None:
+        self.fn = fn
+        self.args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        self._buf, self._eval = fn.buffer()
+        for i, a in enumerate(self.args):
+            self._buf.set_arg(i, memoryview(a))
+        # A conic's evaluation consumes its result pointers (CasADi 3.8.2: a second call with
+        # the same binding leaves the outputs untouched), so results are bound per call.
+        self._res_views = [(i, memoryview(a)) for i, a in enumerate(self.res)]
+
+    def bind_arg(self, i: int, a: np.ndarray) -> None:
+        """Read input ``i`` from ``a`` (1-D float64, nnz_in(i) long, kept alive by this)."""
+        if a.dtype != np.float64 or a.ndim != 1 or a.size != self.fn.nnz_in(i) \
+                or not a.flags.c_contiguous:
+            raise ValueError(f"{self.fn.name()} input {i}: needs a contiguous float64 vector "
+                             f"of {self.fn.nnz_in(i)}")
+        self.args[i] = a
+        self._buf.set_arg(i, memoryview(a))
+
+    def __call__(self) -> None:
+        buf = self._buf
+        for i, v in self._res_views:
+            buf.set_res(i, v)
+        self._eval()
+
+    def stats(self) -> dict:
+        return self._buf.stats()
+
+
 _COLD_STEP_TOL = 1e-4  #: cold-start SQP stops when no variable moves more than this (m, rad, N)
 
 
@@ -480,51 +518,33 @@ class RtiBackend:
             "hpipm": {"mode": "speed_abs", "iter_max": 50, "warm_start": 0},
         })
         self._lbz, self._ubz = lbz, ubz
-        self._bind_buffers()
-
-    def _bind_buffers(self) -> None:
-        """Preallocated numpy arrays bound to both functions through ``Function.buffer`` (no
-        DM conversion per call): the data function writes straight into the QP's inputs."""
-        d, qp = self._data, self._qp
-        self._d_in = [np.zeros(d.nnz_in(i)) for i in range(d.n_in())]
-        self._d_out = [np.zeros(d.nnz_out(i)) for i in range(d.n_out())]
-        self._d_buf, self._d_eval = d.buffer()
-        for i, a in enumerate(self._d_in):
-            self._d_buf.set_arg(i, memoryview(a))
-        for i, a in enumerate(self._d_out):
-            self._d_buf.set_res(i, memoryview(a))
-        A, b, g, lbz, ubz = self._d_out
+        # evaluated on preallocated arrays; the data function writes straight into the QP
+        self._dcall = FastCall(self._data)
+        self._qcall = FastCall(self._qp)
+        A, b, g, lbz_x0, ubz_x0 = self._dcall.res
         feed = {"h": np.array(self._H.nonzeros(), dtype=float), "g": g, "a": A, "lba": b,
-                "uba": b, "lbx": lbz, "ubx": ubz}
-        self._q_in = [feed.get(name, np.zeros(qp.nnz_in(i)))
-                      for i, name in enumerate(qp.name_in())]
-        self._q_out = [np.zeros(qp.nnz_out(i)) for i in range(qp.n_out())]
-        self._q_x = self._q_out[0]
-        self._q_buf, self._q_eval = qp.buffer()
-        for i, a in enumerate(self._q_in):
-            self._q_buf.set_arg(i, memoryview(a))
-        # the conic's evaluation consumes its result pointers (CasADi 3.8.2: a second call
-        # with the same binding leaves the outputs untouched), so they are bound per call
-        self._q_views = [(i, memoryview(a)) for i, a in enumerate(self._q_out)]
+                "uba": b, "lbx": lbz_x0, "ubx": ubz_x0}
+        for i, name in enumerate(self._qp.name_in()):
+            if name in feed:
+                self._qcall.bind_arg(i, feed[name])
 
     def solve(self, p: np.ndarray, w0: np.ndarray, lam_w: np.ndarray | None,
               lam_g: np.ndarray | None) -> BackendResult:
         cfg = self.ocp.cfg
         cold = lam_w is None
         iters = cfg.max_iter if cold else cfg.sqp_iterations
-        w_in, p_in = self._d_in
+        dcall, qcall = self._dcall, self._qcall
+        w_in, p_in = dcall.args
         p_in[:] = p
         w = w0.copy()
-        zx = self._q_x
+        zx = qcall.res[0]
         t0 = time.perf_counter()
         status, done = "not run", 0
         for it in range(iters):
             w_in[:] = w
-            self._d_eval()
-            for i, v in self._q_views:
-                self._q_buf.set_res(i, v)
-            self._q_eval()
-            st = self._q_buf.stats()
+            dcall()
+            qcall()
+            st = qcall.stats()
             done = it + 1
             if not st.get("success", False):
                 status = f"QP failed: {st.get('return_status', 'unknown')}"

@@ -73,3 +73,28 @@ def test_step_result_and_hold_between_solves(vehicle):
     assert all(np.array_equal(r.tau_b, r0.tau_b) for r in results[:cfg.nmpc_every])
     for r in results:
         assert np.allclose(r.tau, np.clip(r.tau_b + r.tau_l1, -50, 50))
+
+
+@pytest.mark.parametrize("name", ["sine", "helix", "hold"])
+def test_reference_along_the_horizon_is_the_trajectorys_own(vehicle, name):
+    """The controller's vectorised reference and the per-axis Reference.state give the same
+    numbers, also placed and inside a HoldAfter (swapped in as the service does at engage)."""
+    from companion.model import NX, inverse_dynamics
+    from companion.reference import HoldAfter, Waypoints
+    cfg = load_controller_config(preset="realtime")
+    N = cfg.nmpc.N
+    base = load_trajectory(name)
+    ctrl = TrackingController(vehicle, cfg, base, use_l1=False)
+    tau_id = inverse_dynamics(vehicle)
+    placed = base.placed(np.array([3.0, -2.0, 7.5]))
+    waypoints = Waypoints(np.array([[0.0, 0, 0], [1, 0, 0], [1, 2, 0]]), np.array([0.5, 0.25]))
+    for ref in (base, placed, HoldAfter(placed, 1.3), waypoints):
+        ctrl.trajectory = ref
+        for t in (0.0, 1.0, 12.345):
+            x_ref, tau_ref = ctrl.reference(t)
+            want_x, want_nd = ref.state(t + cfg.nmpc.dt * np.arange(N + 1))
+            assert x_ref.shape == (N + 1, NX) and tau_ref.shape == (N, 6)
+            assert np.array_equal(x_ref, want_x)
+            want_tau = np.array([np.array(tau_id(want_x[k], want_nd[k], np.zeros(3))).ravel()
+                                 for k in range(N)])
+            np.testing.assert_allclose(tau_ref, want_tau, rtol=1e-12, atol=1e-12)

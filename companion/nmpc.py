@@ -417,6 +417,15 @@ class FastCall:
         self.args[i] = a
         self._buf.set_arg(i, memoryview(a))
 
+    def bind_res(self, i: int, a: np.ndarray) -> None:
+        """Write output ``i`` into ``a`` (1-D float64 view or array, nnz_out(i) long)."""
+        if a.dtype != np.float64 or a.ndim != 1 or a.size != self.fn.nnz_out(i) \
+                or not a.flags.c_contiguous:
+            raise ValueError(f"{self.fn.name()} output {i}: needs a contiguous float64 vector "
+                             f"of {self.fn.nnz_out(i)}")
+        self.res[i] = a
+        self._res_views[i] = (i, memoryview(a))
+
     def __call__(self) -> None:
         buf = self._buf
         for i, v in self._res_views:
@@ -436,8 +445,10 @@ class RtiBackend:
     The cost is already quadratic, so the Gauss-Newton Hessian is the cost's own (constant)
     Hessian; only the dynamics are linearised, at the warm start (the previous plan shifted):
     ``x_{k+1} = F(xb_k, ub_k) + A_k (x_k - xb_k) + B_k (u_k - ub_k)``. The QP is posed in the
-    absolute variables ``z = [x_0 u_0 x_1 ... u_{N-1} x_N]`` (HPIPM's stage order), with the
-    box on tau and the state bounds as simple bounds. A warm tick runs ``sqp_iterations``
+    absolute variables ``z = [u_0 x_1 u_1 ... u_{N-1} x_N]`` (HPIPM's stage order; the
+    measured ``x_0`` is eliminated into the first stage's dynamics, as acados does, instead of
+    being a variable pinned by equal bounds, which costs the interior point about one
+    iteration more), with the box on tau and the state bounds as simple bounds. A warm tick runs ``sqp_iterations``
     QPs (1: real-time iteration); a cold start iterates up to ``max_iter`` QPs until no
     variable moves by more than 1e-4; both stop at the ``max_cpu_time`` budget. A QP that
     HPIPM does not solve is reported not ok (the caller applies the shifted previous plan).
@@ -476,44 +487,49 @@ class RtiBackend:
         XR = ca.reshape(pv[NX:o], NX, N + 1)
         UR = ca.reshape(pv[o:o + NU * N], NU, N)
         Fk, Ak, Bk = lin.map(N)(Xb[:, :N], Ub)
+        x0 = pv[:NX]
+        nq = nz - NX   # QP variables: z without x_0
         rows, rhs = [], []
         for k in range(N):
             A_, B_ = Ak[:, k * NX:(k + 1) * NX], Bk[:, k * NU:(k + 1) * NU]
-            parts = [ca.MX(NX, k * nxu)] if k else []
-            parts += [A_, B_, -ca.MX.eye(NX)]
-            right = nz - k * nxu - (nxu + NX)
+            # A_k x_k + B_k u_k - x_{k+1} = -(F_k - A_k xb_k - B_k ub_k), x_0 known
+            r = -(Fk[:, k] - A_ @ Xb[:, k] - B_ @ Ub[:, k])
+            if k == 0:
+                parts = [B_, -ca.MX.eye(NX)]
+                r = r - A_ @ x0
+            else:
+                parts = [ca.MX(NX, k * nxu - NX), A_, B_, -ca.MX.eye(NX)]
+            right = nq - (k + 1) * nxu
             if right:
                 parts.append(ca.MX(NX, right))
             rows.append(ca.horzcat(*parts))
-            rhs.append(-(Fk[:, k] - A_ @ Xb[:, k] - B_ @ Ub[:, k]))
+            rhs.append(r)
         Qs = np.zeros((NX, NX))
         Qs[:NETA, :NETA] = np.diag(cfg.Q1)
         R, P = cfg.R, ocp.Q3
-        g = []
-        for k in range(N):
+        g = [-2 * ca.DM(R) @ UR[:, 0]]
+        for k in range(1, N):
             g += [-2 * ca.DM(Qs) @ XR[:, k], -2 * ca.DM(R) @ UR[:, k]]
         g.append(-2 * ca.DM(P) @ XR[:, N])
         w_of_z = np.argsort(self._z_of_w)
         big = 1e8  # HPIPM takes no infinities
-        lbz = np.maximum(ocp.lbw[w_of_z], -big)
-        ubz = np.minimum(ocp.ubw[w_of_z], big)
-        x0 = pv[:NX]   # z starts with x_0 (self._ix0 == 0..NX-1)
+        lbz = np.maximum(ocp.lbw[w_of_z], -big)[NX:]
+        ubz = np.minimum(ocp.ubw[w_of_z], big)[NX:]
         data = ca.Function("rti_qp_data", [wv, pv],
-                           [ca.vertcat(*rows), ca.vertcat(*rhs), ca.vertcat(*g),
-                            ca.vertcat(x0, ca.DM(lbz[NX:])), ca.vertcat(x0, ca.DM(ubz[NX:]))])
+                           [ca.vertcat(*rows), ca.vertcat(*rhs), ca.vertcat(*g)])
         self.build_info = {"compiled": False, "cached": False, "compile_s": 0.0, "path": ""}
         if compile:
             self._data, self.build_info = compiled(data)
         else:
             self._data = data
-        blocks = []
-        for k in range(N):
+        blocks = [ca.DM(2 * R)]
+        for k in range(1, N):
             blocks += [ca.DM(2 * Qs), ca.DM(2 * R)]
         blocks.append(ca.DM(2 * P))
         self._H = ca.sparsify(ca.diagcat(*blocks))
         Asp = data.sparsity_out(0)
         self._qp = ca.conic("rti_qp", "hpipm", {"h": self._H.sparsity(), "a": Asp}, {
-            "N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [0] * (N + 1),
+            "N": N, "nx": [0] + [NX] * N, "nu": [NU] * N + [0], "ng": [0] * (N + 1),
             "error_on_fail": False, "print_time": False,
             "hpipm": {"mode": "speed_abs", "iter_max": 50, "warm_start": 0},
         })
@@ -521,12 +537,15 @@ class RtiBackend:
         # evaluated on preallocated arrays; the data function writes straight into the QP
         self._dcall = FastCall(self._data)
         self._qcall = FastCall(self._qp)
-        A, b, g, lbz_x0, ubz_x0 = self._dcall.res
+        A, b, g = self._dcall.res
         feed = {"h": np.array(self._H.nonzeros(), dtype=float), "g": g, "a": A, "lba": b,
-                "uba": b, "lbx": lbz_x0, "ubx": ubz_x0}
+                "uba": b, "lbx": lbz.copy(), "ubx": ubz.copy()}
         for i, name in enumerate(self._qp.name_in()):
             if name in feed:
                 self._qcall.bind_arg(i, feed[name])
+        # the full z = [x_0, QP solution]: the QP writes into the tail of this array
+        self._zfull = np.zeros(nz)
+        self._qcall.bind_res(0, self._zfull[NX:])
 
     def solve(self, p: np.ndarray, w0: np.ndarray, lam_w: np.ndarray | None,
               lam_g: np.ndarray | None) -> BackendResult:
@@ -537,7 +556,8 @@ class RtiBackend:
         w_in, p_in = dcall.args
         p_in[:] = p
         w = w0.copy()
-        zx = qcall.res[0]
+        zx = self._zfull
+        zx[:NX] = p[:NX]
         t0 = time.perf_counter()
         status, done = "not run", 0
         for it in range(iters):

@@ -603,6 +603,8 @@ class NMPC:
         self.cfg = cfg
         self.ocp = OCP(vehicle, cfg)
         self.backend = BACKENDS[cfg.solver](self.ocp)
+        self._tau_max = np.array(cfg.tau_max, dtype=float)
+        self._nodes = np.arange(self.ocp.N + 1, dtype=float)
         self.reset()
 
     def reset(self) -> None:
@@ -623,13 +625,13 @@ class NMPC:
         if s < -1e-9:
             return None
         N = self.ocp.N
-        idx = np.arange(N + 1) + s
+        idx = self._nodes + s
         kx = np.clip(idx, 0, N)
-        lo = np.floor(kx).astype(int)
+        lo = kx.astype(np.intp)          # kx >= 0: truncation is the floor
         hi = np.minimum(lo + 1, N)
         a = (kx - lo)[:, None]
         Xs = (1 - a) * X[lo] + a * X[hi]
-        ku = np.clip(np.floor(idx[:N] + 1e-9).astype(int), 0, N - 1)
+        ku = np.minimum((idx[:N] + 1e-9).astype(np.intp), N - 1)   # idx + 1e-9 >= 0
         Us = U[ku]
         return Xs, Us
 
@@ -646,18 +648,17 @@ class NMPC:
         x_ref = np.asarray(x_ref, dtype=float).reshape(N + 1, NX)
         tau_ref = np.asarray(tau_ref, dtype=float).reshape(N, NU)
         u_prev = self.tau_prev if tau_prev is None else np.asarray(tau_prev, dtype=float)
-        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(x_ref))
-                and np.all(np.isfinite(tau_ref))):
+        if not (np.isfinite(x0).all() and np.isfinite(x_ref).all()
+                and np.isfinite(tau_ref).all()):
             return NMPCResult(np.zeros(NU), False, "non-finite input", 0.0)
         sh = self._shifted(t)
         if sh is None:
             # cold start: the reference inputs and the state held at x0 (x_0 exact)
             Xg = np.repeat(x0[None, :], N + 1, axis=0)
-            Ug = np.clip(tau_ref, -np.array(self.cfg.tau_max), np.array(self.cfg.tau_max))
+            Ug = np.clip(tau_ref, -self._tau_max, self._tau_max)
             lam_w = lam_g = None
         else:
-            Xg, Ug = sh
-            Xg = Xg.copy()
+            Xg, Ug = sh      # fresh arrays
             Xg[0] = x0
             lam_w, lam_g = self._lam_w, self._lam_g
         p = self.ocp.params(x0, x_ref, tau_ref, u_prev)
@@ -669,10 +670,10 @@ class NMPC:
             return NMPCResult(np.zeros(NU), False, f"error: {exc}".splitlines()[0], ms)
         ms = (time.perf_counter() - t0) * 1e3
         X, U = self.ocp.split(r.w)
-        tmax = np.array(self.cfg.tau_max)
+        tmax = self._tau_max
         tau = U[0].copy()
-        ok = (r.ok and bool(np.all(np.isfinite(r.w)))
-              and bool(np.all(np.abs(tau) <= tmax * (1 + 1e-6) + 1e-9)))
+        ok = (r.ok and bool(np.isfinite(r.w).all())
+              and bool((np.abs(tau) <= tmax * (1 + 1e-6) + 1e-9).all()))
         if ok:
             tau = np.clip(tau, -tmax, tmax)  # remove the solver's tolerance overshoot
             self._w, self._lam_w, self._lam_g, self._plan_t = r.w, r.lam_w, r.lam_g, t

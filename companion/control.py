@@ -30,11 +30,12 @@ import numpy as np
 from companion.config import ConfigError, read_yaml
 from companion.l1 import L1Adaptive, L1Config, parse_l1_config
 from companion.model import NU, NX, Vehicle, inverse_dynamics, load_vehicle
-from companion.nmpc import NMPC, OCP, FastCall, NMPCConfig, RtiBackend, parse_nmpc_config
+from companion.nmpc import (NMPC, OCP, FastCall, NMPCConfig, RtiBackend, compiled,
+                            parse_nmpc_config)
 from companion.reference import HoldAfter, Reference, Trajectory
 
 __all__ = ["ControllerConfig", "ControlResult", "TrackingController", "load_controller_config",
-           "preset_names", "build_controller_code", "CONTROLLER_FILE"]
+           "preset_names", "build_controller_code", "feedforward_function", "CONTROLLER_FILE"]
 
 CONTROLLER_FILE = "controller.yaml"
 
@@ -152,7 +153,7 @@ class TrackingController:
         self.nmpc = NMPC(vehicle, config.nmpc)
         self.tau_max = np.array(config.nmpc.tau_max)
         self.l1 = L1Adaptive(vehicle, config.l1, config.control_dt, self.tau_max)
-        self._tau_id = FastCall(inverse_dynamics(vehicle).map(config.nmpc.N))  # v_c = 0
+        self._tau_id = FastCall(feedforward_function(vehicle, config.nmpc))  # v_c = 0
         self._node_offsets = config.nmpc.dt * np.arange(config.nmpc.N + 1)
         self._ref_for: Reference | None = None
         self._ref_fast: _AxesState | None = None
@@ -220,6 +221,15 @@ class TrackingController:
                              self._status, solve_ms, solved)
 
 
+def feedforward_function(vehicle: Vehicle, nmpc: NMPCConfig):
+    """tau_ff along the horizon: the inverse dynamics mapped over the N nodes; on the fast path
+    compiled and cached like the QP data (:func:`companion.nmpc.compiled`)."""
+    fn = inverse_dynamics(vehicle).map(nmpc.N)
+    if nmpc.solver == "rti":
+        fn, _ = compiled(fn)
+    return fn
+
+
 def build_controller_code(cfg) -> dict:
     """Generate and compile the NMPC code of a service config ahead of time (cached on disk).
 
@@ -232,5 +242,7 @@ def build_controller_code(cfg) -> dict:
     if ctrl.nmpc.solver != "rti":
         return {"solver": ctrl.nmpc.solver, "compiled": False, "cached": False,
                 "compile_s": 0.0, "path": "", "note": "nothing to compile for this solver"}
-    backend = RtiBackend(OCP(load_vehicle(cfg.vehicle), ctrl.nmpc))
+    vehicle = load_vehicle(cfg.vehicle)
+    backend = RtiBackend(OCP(vehicle, ctrl.nmpc))
+    feedforward_function(vehicle, ctrl.nmpc)   # small; cached beside the QP data
     return {"solver": "rti", **backend.build_info}

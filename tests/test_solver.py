@@ -102,3 +102,27 @@ def test_solver_bench_writes_json(tmp_path):
         assert list(s) == ["name", "N", "dt", "median_ms", "p99_ms", "max_ms", "mean_error_m",
                            "fallbacks"]
     assert 0 < rep["peak_rss_mb"] < 1000
+
+
+def test_fastcall_matches_an_ordinary_call_on_every_call():
+    """FastCall (Function.buffer) on HPIPM: each evaluation sees the current inputs and writes
+    fresh outputs (CasADi 3.8.2's conic consumes its result pointers: they are re-bound)."""
+    import casadi as ca
+    from companion.nmpc import FastCall
+    H = ca.diag(ca.DM([2.0, 4.0]))
+    A = ca.DM([[1.0, -1.0]])     # one stage: x_1 = u_0 (nx = [0, 1], nu = [1, 0])
+    qp = ca.conic("probe_qp", "hpipm", {"h": H.sparsity(), "a": A.sparsity()}, {
+        "N": 1, "nx": [0, 1], "nu": [1, 0], "ng": [0, 0], "error_on_fail": False,
+        "print_time": False, "hpipm": {"mode": "speed_abs"}})
+    fc = FastCall(qp)
+    names = qp.name_in()
+    fc.args[names.index("h")][:] = np.array(H.nonzeros())
+    fc.args[names.index("a")][:] = np.array(A.nonzeros())
+    for g, ub in (([-2.0, -4.0], 5.0), ([4.0, 0.0], 0.5), ([-20.0, 0.0], 0.5)):
+        fc.args[names.index("g")][:] = g
+        fc.args[names.index("lbx")][:] = -ub
+        fc.args[names.index("ubx")][:] = ub
+        fc()
+        want = qp(h=H, g=g, a=A, lba=0, uba=0, lbx=-ub, ubx=ub)
+        assert fc.stats()["success"]
+        np.testing.assert_allclose(fc.res[0], np.array(want["x"]).ravel(), atol=1e-7)

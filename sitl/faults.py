@@ -46,7 +46,7 @@ from typing import Any, Callable, Iterator
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
-from sitl.server import close_quietly  # noqa: E402
+from sitl.server import close_quietly, drain_wakeups  # noqa: E402
 
 __all__ = ["FaultSpec", "FaultStats", "FrameSplitter", "FaultChannel", "FaultProxy",
            "UdpFaultProxy", "Tamper", "bad_telemetry", "build_frame", "mutate_frame",
@@ -495,11 +495,7 @@ class FaultProxy:
                 for key, _ in self.sel.select(timeout):
                     kind, obj = key.data
                     if kind == "wake":
-                        try:
-                            while self._wake_r.recv(4096):
-                                pass
-                        except (BlockingIOError, InterruptedError, OSError):
-                            pass
+                        drain_wakeups(self._wake_r)
                     elif kind == "listen":
                         self._accept()
                     else:

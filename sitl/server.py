@@ -36,7 +36,16 @@ from companion.config import ConfigError  # noqa: E402
 from companion.signing import RADIO_STATUS_ID, SigningKey, apply_signing, refused_counts  # noqa: E402
 
 __all__ = ["Endpoint", "parse_endpoint", "StreamScheduler", "Peer", "Link", "Server",
-           "RealTimePacer", "NetConfig", "mavlink2", "close_quietly"]
+           "RealTimePacer", "NetConfig", "mavlink2", "close_quietly", "drain_wakeups"]
+
+
+def drain_wakeups(sock: socket.socket) -> None:
+    """Empty a non-blocking wake-up socket (its bytes only say "look again")."""
+    try:
+        while sock.recv(4096):
+            pass
+    except (BlockingIOError, InterruptedError, OSError):
+        pass
 
 
 def close_quietly(selector: selectors.BaseSelector | None, *socks: socket.socket | None) -> None:
@@ -469,11 +478,7 @@ class Server:
         for key, _ in events:
             kind, obj = key.data
             if kind == "wake":
-                try:
-                    while self._wake_r.recv(4096):
-                        pass
-                except (BlockingIOError, InterruptedError, OSError):
-                    pass
+                drain_wakeups(self._wake_r)
             elif kind == "link":
                 if obj.endpoint.kind == "tcp":
                     self._accept(obj)

@@ -21,54 +21,63 @@ import sys
 import threading
 import time
 
+from companion import cliargs
 from companion.config import ConfigError
+from sitl.disturbances import CONDITIONS_FILE
 
 __all__ = ["main", "build_parser"]
 
 
 def _param(text: str) -> tuple[str, float]:
+    """``NAME=VALUE``: a bad value is named as such (not as a bad format)."""
     name, sep, value = text.partition("=")
+    if not sep or not name.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: must be NAME=VALUE, e.g. MOT_3_DIRECTION=-1")
     try:
         v = float(value)
     except ValueError:
-        v = math.nan
-    if not sep or not name or not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text!r}: must be NAME=VALUE, e.g. MOT_3_DIRECTION=-1")
+        raise argparse.ArgumentTypeError(f"{text}: value {value!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text}: value {value!r} is not a finite number")
     return name.strip(), v
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="rov-sitl", description=__doc__.splitlines()[0],
+    conditions = cliargs.known_names(CONDITIONS_FILE, ["none", "current", "random", "waves", "model"])
+    p = cliargs.Parser(
+        prog="rov-sitl", description=cliargs.plain(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Endpoints are pymavlink style: tcp:HOST:PORT (server) or udp:HOST:PORT. "
                "Binds to 127.0.0.1 unless an endpoint names another address.")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="MAVLink endpoint to serve (repeatable; default tcp:127.0.0.1:5760)")
     p.add_argument("--gcs", metavar="udp:HOST:PORT", help="also send to a GCS, e.g. udp:127.0.0.1:14550")
-    p.add_argument("--scenario", default="none", metavar="NAME",
-                   help="disturbance condition from config/scenarios/conditions.yaml (default none)")
-    p.add_argument("--speed", type=float, default=1.0, metavar="K",
-                   help="run K times faster than real time (default 1)")
+    p.add_argument("--scenario", default="none", metavar="NAME", choices=conditions,
+                   help=cliargs.choices_help("disturbance condition of config/scenarios/conditions.yaml",
+                                             conditions, "none"))
+    p.add_argument("--speed", type=cliargs.float_in(0.01, 1000.0), default=1.0, metavar="K",
+                   help="run K times faster than real time, K in [0.01, 1000] (default 1)")
     p.add_argument("--lockstep", action="store_true",
                    help="time advances only when asked (COMMAND_LONG 31010, param1 = seconds)")
-    p.add_argument("--params", metavar="FILE", help="parameter file, loaded and kept up to date")
+    p.add_argument("--params", metavar="FILE", type=cliargs.file_in_existing_dir,
+                   help="parameter file, loaded and kept up to date (its folder must exist)")
     p.add_argument("--profile", default="4.5", choices=["4.5", "4.7"],
-                   help="ArduSub parameter names: 4.5 (BlueOS) or 4.7")
+                   help="ArduSub parameter names: 4.5 (BlueOS) or 4.7 (default 4.5)")
     p.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE",
                    help="set a parameter at start (repeatable), e.g. MOT_3_DIRECTION=-1")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random disturbance and noise")
+    p.add_argument("--seed", type=cliargs.seed, default=0,
+                   help="seed of the random disturbance and noise (default 0)")
     p.add_argument("--config", default="sitl.yaml", metavar="FILE",
                    help="emulator configuration (default config/sitl.yaml)")
-    p.add_argument("--status-period", type=float, default=5.0, metavar="S",
+    p.add_argument("--status-period", type=cliargs.positive_float, default=5.0, metavar="S",
                    help="seconds between status lines (default 5)")
-    p.add_argument("--duration", type=float, default=0.0, metavar="S",
+    p.add_argument("--duration", type=cliargs.positive_float, default=None, metavar="S",
                    help="stop after S wall-clock seconds (default: run until Ctrl-C)")
     p.add_argument("--signing-key", metavar="FILE", default=None,
                    help="MAVLink 2 signing: refuse unsigned or wrongly signed input, sign output "
                         "(key file: 64 hex digits or a passphrase, mode 600)")
-    p.add_argument("--depth", type=float, default=None, metavar="M",
-                   help="start this deep (m, z down) instead of config start.eta")
+    p.add_argument("--depth", type=cliargs.float_in(-1.0, 300.0, " m"), default=None, metavar="M",
+                   help="start this deep (m, z down, in [-1, 300]) instead of config start.eta")
     p.add_argument("--quiet", action="store_true", help="only warnings and errors")
     return p
 
@@ -78,15 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="rov-sitl %(levelname)s: %(message)s")
     from sitl.emulator import Emulator   # heavy imports after argument parsing
-    if not (math.isfinite(args.status_period) and args.status_period > 0):
-        print("rov-sitl: error: --status-period must be > 0", file=sys.stderr)
-        return 2
-    x0 = None
-    if args.depth is not None:
-        if not (math.isfinite(args.depth) and -1.0 <= args.depth <= 300.0):
-            print(f"rov-sitl: error: --depth {args.depth}: must be a number in [-1, 300] m", file=sys.stderr)
-            return 2
-        x0 = [0.0, 0.0, args.depth] + [0.0] * 9
+    x0 = None if args.depth is None else [0.0, 0.0, args.depth] + [0.0] * 9
     try:
         emu = Emulator(config=args.config, x0=x0, listen=args.listen, gcs=args.gcs,
                        scenario=args.scenario, speed=args.speed, lockstep=args.lockstep,
@@ -115,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"rov-sitl: MAVLink on {url}", flush=True)
         if args.params:
             print(f"rov-sitl: parameters in {args.params}", flush=True)
-    t_end = time.monotonic() + args.duration if args.duration > 0 else math.inf
+    t_end = time.monotonic() + args.duration if args.duration is not None else math.inf
     try:
         while not stop.is_set() and emu.running:
             stop.wait(min(args.status_period, max(0.0, t_end - time.monotonic())))

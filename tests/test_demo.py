@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from sitl.demo import main
 
 
@@ -18,5 +20,7 @@ def test_demo_short_flight(tmp_path, capsys):
 
 
 def test_demo_unknown_scenario(capsys):
-    assert main(["--scenario", "storm"]) == 2
-    assert "unknown condition 'storm'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:      # refused by the argument parser, before rov-sitl starts
+        main(["--scenario", "storm"])
+    assert exc.value.code == 2
+    assert "--scenario: invalid choice: 'storm'" in capsys.readouterr().err

@@ -23,12 +23,12 @@ import gc
 import json
 import platform
 import time
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from companion.allocation import Allocator, pwm_to_wrench
+from companion import cliargs
 from companion.mixer import mix_vectored_6dof, normalise_rc, wrench_to_channels
 from companion.thrusters import load_thrusters
 
@@ -36,13 +36,17 @@ HELP = "time one inverse allocation with PWM conversion (median, p99; target p99
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--samples", type=int, default=5000, help="calls per workload")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--vehicle", default="vehicle/bluerov2_heavy.yaml")
-    p.add_argument("--failed", type=int, nargs="*", default=[], metavar="MOTOR",
-                   help="motor numbers to mark failed")
-    p.add_argument("--target-us", type=float, default=100.0, help="p99 target, us (issue 4)")
-    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write results here")
+    p.add_argument("--samples", type=cliargs.int_at_least(100), default=5000, metavar="N",
+                   help="calls per workload, >= 100 (default 5000)")
+    p.add_argument("--seed", type=cliargs.seed, default=0, help="seed of the random wrenches (default 0)")
+    p.add_argument("--vehicle", default="vehicle/bluerov2_heavy.yaml", metavar="FILE",
+                   help="vehicle file with the thrusters (default vehicle/bluerov2_heavy.yaml)")
+    p.add_argument("--failed", type=cliargs.motor_number, nargs="*", default=[], metavar="MOTOR",
+                   help="motor numbers (1-8) to mark failed")
+    p.add_argument("--target-us", type=cliargs.positive_float, default=100.0, metavar="US",
+                   help="p99 target, us (default 100)")
+    p.add_argument("--json", type=cliargs.output_file, default=None, metavar="FILE",
+                   help="write results here")
 
 
 def _time(fn: Callable[[np.ndarray], object], inputs: np.ndarray, warmup: int = 200) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""``rov-bench`` entry point: dispatches to one module per benchmark.
+"""rov-bench entry point: dispatches to one module per benchmark.
 
 Each bench module in :mod:`sitl.bench` defines ``HELP``, ``add_arguments(parser)`` and
 ``run(args) -> int``. Configuration errors end with one line on stderr and exit status 2.
@@ -11,9 +11,10 @@ import importlib
 import logging
 import sys
 
+from companion import cliargs
 from companion.config import ConfigError
 
-__all__ = ["main", "BENCHES"]
+__all__ = ["main", "build_parser", "BENCHES"]
 
 #: bench name -> module implementing it
 BENCHES: dict[str, str] = {
@@ -37,15 +38,24 @@ def _available() -> dict[str, object]:
     return mods
 
 
+def build_parser(mods: dict[str, object] | None = None) -> argparse.ArgumentParser:
+    """The rov-bench parser, one subcommand per available bench module."""
+    mods = _available() if mods is None else mods
+    parser = cliargs.Parser(prog="rov-bench",
+                            description="benchmarks of the companion and the emulator, one per subcommand")
+    sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH",
+                                help=f"the bench to run: {', '.join(mods)}")
+    for name, mod in mods.items():
+        text = cliargs.plain(getattr(mod, "HELP", ""))
+        p = sub.add_parser(name, help=text, description=text)
+        mod.add_arguments(p)  # type: ignore[attr-defined]
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     mods = _available()
-    parser = argparse.ArgumentParser(prog="rov-bench", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
-    for name, mod in mods.items():
-        p = sub.add_parser(name, help=getattr(mod, "HELP", ""), description=getattr(mod, "HELP", ""))
-        mod.add_arguments(p)  # type: ignore[attr-defined]
-    args = parser.parse_args(argv)
+    args = build_parser(mods).parse_args(argv)
     try:
         return int(mods[args.bench].run(args) or 0)  # type: ignore[attr-defined]
     except ConfigError as exc:

@@ -9,24 +9,30 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 
+from companion import cliargs
 from companion.model import inverse_dynamics, load_vehicle
-from companion.reference import load_trajectory
-from sitl.disturbances import load_condition
+from companion.reference import TRAJECTORIES_FILE, load_trajectory
+from sitl.disturbances import CONDITIONS_FILE, load_condition
 from sitl.plant import Plant
 
 HELP = "open-loop feed-forward flight of a reference on the truth plant (model sanity check)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--trajectory", default="sine")
-    p.add_argument("--condition", default="none")
-    p.add_argument("--duration", type=float, default=20.0)
-    p.add_argument("--dt", type=float, default=0.05, help="control period, s")
-    p.add_argument("--out", type=Path, default=None, help="folder for plant.json")
+    trajectories = cliargs.known_names(TRAJECTORIES_FILE, ["sine", "helix", "hold"])
+    conditions = cliargs.known_names(CONDITIONS_FILE, ["none", "current", "random", "waves", "model"])
+    p.add_argument("--trajectory", default="sine", choices=trajectories, metavar="NAME",
+                   help=cliargs.choices_help("reference", trajectories, "sine"))
+    p.add_argument("--condition", default="none", choices=conditions, metavar="NAME",
+                   help=cliargs.choices_help("disturbance condition", conditions, "none"))
+    p.add_argument("--duration", type=cliargs.positive_float, default=20.0, metavar="S",
+                   help="simulated seconds (default 20)")
+    p.add_argument("--dt", type=cliargs.positive_float, default=0.05, metavar="S",
+                   help="control period, s (default 0.05)")
+    p.add_argument("--out", type=cliargs.output_dir, default=None, metavar="DIR", help="folder for plant.json")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -30,11 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
+from companion import cliargs
 from companion.control import ControllerConfig, load_controller_config
 from companion.model import NX, load_vehicle, rk4
-from companion.reference import load_trajectory
+from companion.reference import TRAJECTORIES_FILE, load_trajectory
 from sitl.closed_loop import simulate
-from sitl.disturbances import load_condition
+from sitl.disturbances import CONDITIONS_FILE, load_condition
 
 HELP = "NMPC solve times: IPOPT vs the real-time fast path (and do-mpc), L1, allocation, RSS"
 
@@ -42,11 +43,18 @@ SETUP_KEYS = ["name", "N", "dt", "median_ms", "p99_ms", "max_ms", "mean_error_m"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--json", type=Path, default=None, help="write the results here")
-    p.add_argument("--preset", default="tracking", help="controller preset whose OCP is timed")
-    p.add_argument("--trajectory", default="sine")
-    p.add_argument("--condition", default="none")
-    p.add_argument("--duration", type=float, default=60.0, help="simulated seconds per setup")
+    presets = cliargs.known_names("controller.yaml", ["paper", "tracking", "realtime"])
+    trajectories = cliargs.known_names(TRAJECTORIES_FILE, ["sine", "helix", "hold"])
+    conditions = cliargs.known_names(CONDITIONS_FILE, ["none", "current", "random", "waves", "model"])
+    p.add_argument("--json", type=cliargs.output_file, default=None, metavar="FILE", help="write the results here")
+    p.add_argument("--preset", default="tracking", choices=presets, metavar="NAME",
+                   help=cliargs.choices_help("controller preset whose OCP is timed", presets, "tracking"))
+    p.add_argument("--trajectory", default="sine", choices=trajectories, metavar="NAME",
+                   help=cliargs.choices_help("reference", trajectories, "sine"))
+    p.add_argument("--condition", default="none", choices=conditions, metavar="NAME",
+                   help=cliargs.choices_help("disturbance condition", conditions, "none"))
+    p.add_argument("--duration", type=cliargs.positive_float, default=60.0, metavar="S",
+                   help="simulated seconds per setup (default 60)")
     p.add_argument("--fresh-build", action="store_true",
                    help="compile into an empty cache to measure the first-use compile time")
     p.add_argument("--no-dompc", action="store_true", help="skip do-mpc even if installed")

@@ -1,0 +1,241 @@
+"""Argument types and checks shared by the command-line tools.
+
+Used by rov-companion (``companion/cli.py``) and by rov-sitl, rov-demo and rov-bench (``sitl/``).
+Every ``type=`` function here takes the option's text and returns the converted value, or raises
+:class:`argparse.ArgumentTypeError` with a short reason; :class:`Parser` turns that into one line
+on stderr, ``PROG: error: argument --opt: REASON``, and exit status 2, before the tool starts
+anything. Output-path checks create nothing: they probe the nearest existing folder with a
+temporary file that is removed at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Iterable, NoReturn, Sequence
+
+__all__ = [
+    "Parser", "plain", "known_names", "choices_help",
+    "positive_float", "non_negative_float", "float_in", "positive_int", "int_at_least", "int_in",
+    "seed", "motor_number", "output_dir", "output_file", "file_in_existing_dir", "RerunSpec",
+    "iter_parsers",
+]
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line: ``PROG: error: MESSAGE (see PROG --help)``.
+
+    Subparsers made from it are Parsers too (argparse uses the parent's class)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def plain(text: str | None) -> str:
+    """A docstring as plain help text: no reST markup (double backticks, roles, ``::``)."""
+    text = (text or "").strip()
+    text = re.sub(r":[a-z]+:`~?([^`]*)`", r"\1", text)
+    text = re.sub(r"::$", ":", text, flags=re.M)
+    return text.replace("``", "")
+
+
+def known_names(path: str, fallback: Sequence[str]) -> list[str]:
+    """The entry names of a config file of named entries (presets, trajectories, conditions);
+    ``fallback`` when the file cannot be read (the tool then reports the file itself later)."""
+    from companion.config import ConfigError, read_yaml
+
+    try:
+        names = read_yaml(path).keys()
+    except ConfigError:
+        return list(fallback)
+    return names or list(fallback)
+
+
+def choices_help(text: str, choices: Iterable[str], default: object = None) -> str:
+    """``text`` followed by the allowed values (and the default, if any), as an argparse help."""
+    out = f"{text}: {', '.join(str(c) for c in choices)}"
+    if default is not None:
+        d = " ".join(default) if isinstance(default, (list, tuple)) else default
+        out += f" (default {d})"
+    return out.replace("%", "%%")     # argparse %-formats help strings
+
+
+# -- numbers ----------------------------------------------------------------------------------
+def _number(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text}: must be a finite number")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0 (durations, periods, rates)."""
+    v = _number(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"{text}: must be a finite number > 0")
+    return v
+
+
+def non_negative_float(text: str) -> float:
+    """A finite number >= 0 (e.g. a status period where 0 means none)."""
+    v = _number(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text}: must be a finite number >= 0")
+    return v
+
+
+def float_in(lo: float, hi: float, unit: str = "") -> Callable[[str], float]:
+    """A type: a finite number in [lo, hi]."""
+    def check(text: str) -> float:
+        v = _number(text)
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{text}: must be a number in [{lo:g}, {hi:g}]{unit}")
+        return v
+    check.__name__ = f"number in [{lo:g}, {hi:g}]"
+    return check
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text, 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+
+
+def int_in(lo: int, hi: int, what: str = "an integer") -> Callable[[str], int]:
+    """A type: an integer in [lo, hi]."""
+    def check(text: str) -> int:
+        v = _integer(text)
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{text}: must be {what} in [{lo}, {hi}]")
+        return v
+    check.__name__ = f"integer in [{lo}, {hi}]"
+    return check
+
+
+def int_at_least(lo: int) -> Callable[[str], int]:
+    """A type: an integer >= lo."""
+    def check(text: str) -> int:
+        v = _integer(text)
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{text}: must be an integer >= {lo}")
+        return v
+    check.__name__ = f"integer >= {lo}"
+    return check
+
+
+positive_int = int_at_least(1)
+seed = int_in(0, 2**32 - 1, "a seed")
+motor_number = int_in(1, 8, "a motor number")
+
+
+# -- paths ------------------------------------------------------------------------------------
+def _probe_dir(folder: Path, shown: str) -> None:
+    """Fail unless a file can be created in the existing folder ``folder`` (leaves nothing)."""
+    if not folder.is_dir():
+        raise argparse.ArgumentTypeError(f"{shown}: {folder} is not a folder")
+    try:
+        fd, name = tempfile.mkstemp(prefix=".rov-probe-", dir=folder)
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{shown}: cannot write in {folder}: {exc.strerror}") from None
+    os.close(fd)
+    os.unlink(name)
+
+
+def _existing_ancestor(p: Path, shown: str) -> Path:
+    """The nearest existing ancestor of ``p``; fail if one on the way is a file."""
+    q = Path(os.path.abspath(p))       # normalised: "a/../b" is b, as the kernel sees it
+    while not q.exists():
+        if q.parent == q:
+            break
+        q = q.parent
+    if q.exists() and not q.is_dir():
+        raise argparse.ArgumentTypeError(f"{shown}: {q} is a file, not a folder")
+    return q
+
+
+def output_dir(text: str) -> Path:
+    """A folder the tool can create (with its parents) or write into; nothing is created here."""
+    if not text:
+        raise argparse.ArgumentTypeError("empty path")
+    p = Path(text)
+    _probe_dir(_existing_ancestor(p, text), text)
+    return p
+
+
+def _check_file_target(p: Path, shown: str) -> None:
+    if p.is_dir():
+        raise argparse.ArgumentTypeError(f"{shown}: is a folder, not a file")
+    if p.exists():
+        try:
+            with open(p, "ab"):
+                pass
+        except OSError as exc:
+            raise argparse.ArgumentTypeError(f"{shown}: cannot write: {exc.strerror}") from None
+
+
+def output_file(text: str) -> Path:
+    """A file the tool can write (its missing folders created by the tool); nothing is created."""
+    if not text:
+        raise argparse.ArgumentTypeError("empty path")
+    p = Path(text)
+    _check_file_target(p, text)
+    if not p.exists():
+        _probe_dir(_existing_ancestor(p.parent, text), text)
+    return p
+
+
+def file_in_existing_dir(text: str) -> Path:
+    """A file to read and write whose folder must already exist (it is not created)."""
+    if not text:
+        raise argparse.ArgumentTypeError("empty path")
+    p = Path(text)
+    folder = Path(os.path.abspath(p)).parent
+    if not folder.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: folder {folder} does not exist")
+    _check_file_target(p, text)
+    if not p.exists():
+        _probe_dir(folder, text)
+    return p
+
+
+class RerunSpec(argparse.Action):
+    """``--rerun spawn | save FILE.rrd | connect [URL]``, checked when parsed (the save file too)."""
+
+    SHAPE = "must be 'spawn', 'save FILE.rrd' or 'connect [URL]'"
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:
+        spec = list(values)
+        kind = spec[0] if spec else ""
+        ok = (kind == "spawn" and len(spec) == 1) or (kind == "save" and len(spec) == 2) or (
+            kind == "connect" and len(spec) in (1, 2))
+        if not ok:
+            parser.error(f"argument {option_string}: {' '.join(spec)!r}: {self.SHAPE}")
+        if kind == "save":
+            try:
+                file_in_existing_dir(spec[1])
+            except argparse.ArgumentTypeError as exc:
+                parser.error(f"argument {option_string} save: {exc}")
+        if kind == "connect" and len(spec) == 2 and "://" not in spec[1]:
+            parser.error(f"argument {option_string} connect: {spec[1]!r}: must be a URL, "
+                         "e.g. rerun+http://127.0.0.1:9876/proxy")
+        setattr(namespace, self.dest, spec)
+
+
+# -- introspection (tests, docs) ----------------------------------------------------------------
+def iter_parsers(parser: argparse.ArgumentParser) -> Iterable[argparse.ArgumentParser]:
+    """``parser`` and every subcommand parser under it, depth first."""
+    yield parser
+    for action in parser._actions:          # noqa: SLF001 - argparse has no public walk
+        if isinstance(action, argparse._SubParsersAction):   # noqa: SLF001
+            for sub in dict.fromkeys(action.choices.values()):
+                yield from iter_parsers(sub)
+

@@ -11,7 +11,7 @@ Without per-thruster passthrough the companion can fly in MANUAL mode by overrid
 
 Sources: ArduPilot ``libraries/AP_Motors/AP_Motors6DOF.cpp`` (``setup_motors``,
 ``output_armed_stabilizing_vectored_6dof``, ``calc_thrust_to_pwm``), ``ArduSub/mode_manual.cpp``
-and ``libraries/RC_Channel/RC_Channel.cpp`` (``norm_input``); shared/notes/ardusub-facts.md sec. 1.
+and ``libraries/RC_Channel/RC_Channel.cpp`` (``norm_input``); docs/ardusub.md section 1.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Getting PWM to the thrusters: RC passthrough (channels 9-16) or ArduSub's mixer (channels 1-6).
 
-Passthrough (ardusub-facts section 4): on engage, neutral is sent on channels 9-16 first, then
+Passthrough (docs/ardusub.md section 4.2): on engage, neutral is sent on channels 9-16 first, then
 SERVOn_FUNCTION of each motor output is set to RCIN(8 + motor) and confirmed by PARAM_VALUE;
 only then may the controller's PWM go out. Passthrough bypasses ArduSub's arming checks and
 mixer, and MOT_n_DIRECTION: the allocator applies the directions. On release, neutral is sent

@@ -1,4 +1,4 @@
-"""Preflight: can this vehicle be controlled safely by the companion? (ardusub-facts.md)
+"""Preflight: can this vehicle be controlled safely by the companion? (docs/ardusub.md)
 
 Works on a plain ``{name: value}`` dict of the vehicle's parameters so it can be tested without
 a link. ArduSub 4.5 names (``SYSID_MYGCS``) and 4.7 names (``MAV_GCS_SYSID``) are both accepted.

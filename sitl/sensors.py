@@ -1,7 +1,7 @@
 """What ArduSub's sensors and estimator report about the true state: pure functions.
 
 The emulator has no EKF: telemetry is the plant state (optionally delayed and noisy), expressed
-the way ArduSub expresses it (shared/notes/ardusub-facts.md, sections 6 and 8):
+the way ArduSub expresses it (docs/ardusub.md, sections 6 and 8):
 
 - ATTITUDE: roll, pitch, yaw (rad, yaw wrapped to [-pi, pi]) and the body rates p, q, r (rad/s,
   the gyro is in the body frame FRD);

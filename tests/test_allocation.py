@@ -1,4 +1,4 @@
-"""Allocation matrix, bounded inverse allocation, PWM and the forward map (issue 4)."""
+"""Allocation matrix, bounded inverse allocation, PWM and the forward map."""
 
 import numpy as np
 import pytest
@@ -9,7 +9,7 @@ from scipy.optimize import lsq_linear
 from companion.allocation import Allocator, BoundedLeastSquares, allocation_matrix, pwm_to_wrench
 from companion.thrusters import T200Curve, load_thrusters
 
-# ArduSub AP_Motors6DOF.cpp, SUB_FRAME_VECTORED_6DOF (shared/notes/ardusub-facts.md section 1):
+# ArduSub AP_Motors6DOF.cpp, SUB_FRAME_VECTORED_6DOF (docs/ardusub.md section 1):
 # motor: roll, pitch, yaw, throttle, forward, lateral
 ARDUSUB_TABLE = np.array([
     [0, 0, 1, 0, -1, 1],

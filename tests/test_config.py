@@ -1,4 +1,4 @@
-"""Bad vehicle configs stop with one line naming file, field and allowed range (issue 2)."""
+"""Bad vehicle configs stop with one line naming file, field and allowed range."""
 
 import re
 from pathlib import Path

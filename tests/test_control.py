@@ -1,4 +1,4 @@
-"""Controller config and the TrackingController composition (issue 3)."""
+"""Controller config and the TrackingController composition."""
 
 from pathlib import Path
 

@@ -1,4 +1,4 @@
-"""The fault-injecting proxy (sitl/faults.py) and bad telemetry reaching the companion (issue 8).
+"""The fault-injecting proxy (sitl/faults.py) and bad telemetry reaching the companion.
 
 The channel core runs on a fake clock (no sleeps, no timing assertions); the socket proxy and
 the companion run in lockstep with a zero-delay proxy that waits until it passed every byte on.

@@ -1,4 +1,4 @@
-"""Fuzzing (issue 8): random and mutated MAVLink frames at the emulator, at the companion's Link and
+"""Fuzzing: random and mutated MAVLink frames at the emulator, at the companion's Link and
 at Companion.tick in flight; random and mutated YAML configs through every config loader.
 
 Valid-CRC frames with random payloads reach the decoders and handlers with arbitrary field values

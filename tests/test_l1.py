@@ -1,4 +1,4 @@
-"""L1 augmentation, eqs. (22)-(31) (issue 3): estimate, compensation, anti-windup."""
+"""L1 augmentation, eqs. (22)-(31): estimate, compensation, anti-windup."""
 
 import numpy as np
 import pytest

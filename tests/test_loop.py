@@ -1,4 +1,4 @@
-"""Fixed-rate loop on a fake clock: no drift, overruns counted and skipped (issue 6)."""
+"""Fixed-rate loop on a fake clock: no drift, overruns counted and skipped."""
 
 import pytest
 

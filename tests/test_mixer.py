@@ -1,4 +1,4 @@
-"""ArduSub VECTORED_6DOF mixer path: RC channels <-> motor PWM <-> wrench (issue 4, item 4)."""
+"""ArduSub VECTORED_6DOF mixer path: RC channels <-> motor PWM <-> wrench (docs/ardusub.md section 1)."""
 
 import numpy as np
 import pytest
@@ -10,7 +10,7 @@ from companion.mixer import (INPUT_AXIS, RC_CHANNELS, VECTORED_6DOF_FACTORS, Cha
                              mix_vectored_6dof, normalise_rc, rc_to_motor_pwm, wrench_to_channels)
 from companion.thrusters import load_thrusters
 
-# shared/notes/ardusub-facts.md section 1: roll, pitch, yaw, throttle, forward, lateral
+# docs/ardusub.md section 1: roll, pitch, yaw, throttle, forward, lateral
 NOTES_TABLE = [
     [0, 0, 1, 0, -1, 1], [0, 0, -1, 0, -1, -1], [0, 0, -1, 0, 1, 1], [0, 0, 1, 0, 1, -1],
     [1, -1, 0, -1, 0, 0], [-1, -1, 0, -1, 0, 0], [1, 1, 0, -1, 0, 0], [-1, 1, 0, -1, 0, 0],
@@ -41,7 +41,7 @@ def test_norm_input():
 
 
 def test_observed_on_real_ardusub_sitl():
-    # ardusub-facts section 8 (MANUAL, armed): forward 0.25, throttle up 0.3, yaw 0.25
+    # docs/ardusub.md section 4.3, observed (MANUAL, armed): forward 0.25, throttle up 0.3, yaw 0.25
     assert list(mix_vectored_6dof({"forward": 0.25})) == [1400, 1400, 1600, 1600] + [1500] * 4
     assert list(mix_vectored_6dof({"throttle": 0.3})[4:6]) == [1380, 1380]
     assert list(mix_vectored_6dof({"yaw": 0.25})[:4]) == [1600, 1400, 1400, 1600]

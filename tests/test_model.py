@@ -1,4 +1,4 @@
-"""Physics checks of companion.model (issue 2)."""
+"""Physics checks of companion.model."""
 
 import casadi as ca
 import numpy as np

@@ -1,4 +1,4 @@
-"""NMPC of eqs. (14)-(18) (issue 3): OCP pieces, limits, failures, closed-loop tracking."""
+"""NMPC of eqs. (14)-(18): OCP pieces, limits, failures, closed-loop tracking."""
 
 import dataclasses
 

@@ -1,4 +1,4 @@
-"""Preflight refuses an unsafe vehicle with the one-line fix (issue 6)."""
+"""Preflight refuses an unsafe vehicle with the one-line fix."""
 
 import pytest
 

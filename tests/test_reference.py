@@ -1,4 +1,4 @@
-"""Reference trajectories (eqs. 33-34) and disturbances (eqs. 39-41), issue 2."""
+"""Reference trajectories (eqs. 33-34) and disturbances (eqs. 39-41)."""
 
 import numpy as np
 import pytest

@@ -1,6 +1,6 @@
 """ArduSub's behaviour in the emulator, without sockets: overrides, mixer, passthrough, failsafes.
 
-Numbers are ArduSub's (shared/notes/ardusub-facts.md, sections 1, 4, 5 and 8).
+Numbers are ArduSub's (docs/ardusub.md, sections 1, 4, 5 and 8).
 """
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""The fast NMPC path (issue 7): real-time iteration, compiled code cache, fallback, bench."""
+"""The fast NMPC path: real-time iteration, compiled code cache, fallback, bench."""
 
 import dataclasses
 import json

@@ -1,4 +1,4 @@
-"""Telemetry to 12-state with sanity checks (issues 6 and 8)."""
+"""Telemetry to 12-state with sanity checks."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""Supervisor state machine: engage only on a fresh request, release on every cause (issue 6)."""
+"""Supervisor state machine: engage only on a fresh request, release on every cause."""
 
 import pytest
 

@@ -1,4 +1,4 @@
-"""T200 curve and thruster configuration (issue 4)."""
+"""T200 curve and thruster configuration."""
 
 from pathlib import Path
 
@@ -14,7 +14,7 @@ from companion.thrusters import (KGF, T200Curve, Thruster, ThrusterConfig, direc
 
 SHIPPED = config_dir() / "vehicle" / "bluerov2_heavy.yaml"
 
-# shared/notes/ardusub-facts.md section 3: Blue Robotics' published T200 force, kgf (2 decimals).
+# docs/ardusub.md section 3: Blue Robotics' published T200 force, kgf (2 decimals).
 PUBLISHED_PWM = [1100, 1200, 1300, 1400, 1452, 1500, 1548, 1600, 1700, 1800, 1900]
 PUBLISHED_KGF = {
     12: [-2.90, -1.95, -1.02, -0.32, -0.06, 0, 0.07, 0.39, 1.28, 2.46, 3.71],
@@ -24,7 +24,7 @@ PUBLISHED_KGF = {
 }
 PUBLISHED_ZERO_BAND = {12: (1464, 1536), 14: (1468, 1532), 16: (1472, 1528), 18: (1472, 1528)}
 
-# ardusub-facts section 2 (BlueROV2 Heavy URDF): position and direction per motor.
+# docs/ardusub.md section 2 (BlueROV2 Heavy URDF): position and direction per motor.
 GEOMETRY = {
     1: ((0.14, 0.092, 0.0), (-0.707, 0.707, 0)),
     2: ((0.14, -0.092, 0.0), (-0.707, -0.707, 0)),

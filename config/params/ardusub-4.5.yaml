@@ -1,7 +1,7 @@
 # ArduSub 4.5 parameters as rov-sitl emulates them: the names BlueOS ships (SYSID_THISMAV,
 # SYSID_MYGCS, SR0_*) and the defaults of a BlueROV2 Heavy. Facts cited from
-# shared/notes/ardusub-facts.md as [section]; "src" = ArduPilot/ardupilot source as read for
-# issue 5 (ArduSub/Parameters.cpp, config.h, GCS_MAVLink). Types are ArduPilot's AP_Param types,
+# docs/ardusub.md as [section]; "src" = ArduPilot/ardupilot source
+# (ArduSub/Parameters.cpp, config.h, GCS_MAVLink). Types are ArduPilot's AP_Param types,
 # sent in PARAM_VALUE.param_type. A name with {n} is a family; `n` gives its range and `per`
 # overrides the default of single members.
 version: "4.5"
@@ -16,7 +16,7 @@ params:
   FS_PILOT_INPUT:   {type: INT8,  default: 2}            # [4] 0 off, 1 warn, 2 disarm
   FS_PILOT_TIMEOUT: {type: FLOAT, default: 3.0}          # [4] s without MANUAL_CONTROL / overrides
   FS_GCS_ENABLE:    {type: INT8,  default: 2}            # [4] 0 off, 1 warn, 2 disarm, 3 depth hold, 4 surface
-  FS_GCS_TIMEOUT:   {type: FLOAT, default: 5.0}          # src: config.h FS_GCS_TIMEOUT_S 5.0 ([4] says 2.5 s: older firmware)
+  FS_GCS_TIMEOUT:   {type: FLOAT, default: 5.0}          # src: config.h FS_GCS_TIMEOUT_S 5.0 (2.5 s in older firmware [4])
   JS_GAIN_DEFAULT:  {type: FLOAT, default: 0.5}          # [4] joystick gain: full stick = +-200 us at 0.5
   JS_GAIN_MIN:      {type: FLOAT, default: 0.25}         # src: Parameters.cpp
   JS_GAIN_MAX:      {type: FLOAT, default: 1.0}          # src: Parameters.cpp

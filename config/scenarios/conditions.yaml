@@ -1,5 +1,5 @@
 # Environmental conditions of section 3.1. A disturbance is a water velocity v_c in the earth
-# frame (m/s) acting through the relative velocity (paper-notes). 'model' is the
+# frame (m/s) acting through the relative velocity (docs/paper-notes.md). 'model' is the
 # model-uncertainty condition: no current, the controller's model at a fraction of the truth.
 none:
   kind: none

@@ -1,5 +1,5 @@
 # BlueROV2 Heavy: hydrodynamic model of the paper (eqs. 6-10), coefficients of its Table 3
-# (taken there from Wu 2018), read as in shared/notes/paper-notes.md. SI units, body frame FRD,
+# (taken there from Wu 2018), read as in docs/paper-notes.md. SI units, body frame FRD,
 # CG at the body origin. Damping and added-mass coefficients are negative by convention
 # (Fossen's hydrodynamic derivatives); the loader rejects a wrong sign.
 name: bluerov2_heavy
@@ -28,8 +28,8 @@ linear_damping:  # eq. (9), linear part
 
 quadratic_damping:  # eq. (9), quadratic part
   Xuu: -18.18    # kg/m, Table 3
-  Yvv: -21.66    # kg/m, Table 3 prints +21.66: sign typo (paper-notes), negative is stable
-  Zww: -36.99    # kg/m, Table 3 prints +36.99: sign typo (paper-notes)
+  Yvv: -21.66    # kg/m, Table 3 prints +21.66: sign typo (docs/paper-notes.md), negative is stable
+  Zww: -36.99    # kg/m, Table 3 prints +36.99: sign typo (docs/paper-notes.md)
   Kpp: -1.55     # kg m^2/rad^2, Table 3
   Mqq: -1.55     # kg m^2/rad^2, Table 3
   Nrr: -1.55     # kg m^2/rad^2, Table 3
@@ -37,12 +37,12 @@ quadratic_damping:  # eq. (9), quadratic part
 restoring:       # eq. (10)
   g: 9.81                  # m/s^2, Table 3; weight W = m g
   buoyancy_ratio: 1.0      # B / W; eq. (10) assumes neutral buoyancy B = m g
-  r_b: [0.0, 0.0, -0.02]   # m, centre of buoyancy in body FRD: 2 cm above the CG (paper-notes default)
+  r_b: [0.0, 0.0, -0.02]   # m, centre of buoyancy in body FRD: 2 cm above the CG (default, docs/paper-notes.md)
 
 # Thrusters (companion.thrusters.load_thrusters): eight Blue Robotics T200 in ArduSub's
 # FRAME_CONFIG 2 (VECTORED_6DOF, the Heavy). Geometry from the BlueROV2 Heavy URDF
 # (Robotic-Decision-Making-Lab/blue, blue_description/description/bluerov2_heavy/urdf.xacro) as
-# tabulated in shared/notes/ardusub-facts.md section 2; B = [d; r x d] built from it reproduces the
+# tabulated in docs/ardusub.md section 2; B = [d; r x d] built from it reproduces the
 # signs of ArduSub's motor-factor table (libraries/AP_Motors/AP_Motors6DOF.cpp), tested.
 thrusters:
   model: t200
@@ -65,5 +65,5 @@ thrusters:
 battery:
   # V, picks the T200 curve (interpolated between the published 10-20 V curves). Blue Robotics'
   # 4S lithium-ion battery: 14.8 V nominal, 16.8 V full; 16 V is also the voltage of Blue Robotics'
-  # headline T200 figures (ardusub-facts section 3).
+  # headline T200 figures (docs/ardusub.md section 3).
   voltage: 16.0

@@ -16,28 +16,67 @@ A failed or non-converged NMPC solve is never applied: the tick returns ``ok=Fal
 safe action, the previous plan's input for this time (or zeros when there is none), and the
 caller counts it. ``tau`` is always finite and inside the box.
 
+Heading (``yaw:`` of a preset). The OCP's costs are quadratic in ``psi - psi_R``, so the yaw
+the NMPC sees must be near its reference; the telemetry's yaw is wrapped to [-pi, pi] and the
+reference yaw is continuous (it may pass 180 deg). At every solve, before the NMPC:
+
+1. the measured yaw is re-expressed as a continuous heading (:func:`continuous_heading`):
+   ``psi_c = psi_prev + wrap(psi_meas - psi_prev)`` (no 2 pi jump from one solve to the next,
+   also when the vehicle crosses 180 deg), re-anchored at ``psi_R + wrap(psi_meas - psi_R)``
+   only if ``|psi_c - psi_R| > pi + hysteresis`` (then the stored plan is dropped: a cold
+   start, whose guess is the measured state). x_0 gets ``psi_c``;
+2. the yaw reference along the horizon is rate-limited from ``psi_c`` (:func:`govern_yaw`):
+   ``psi_k = psi_c + clip(psi_R,k - psi_c, +-rate_max t_k)``, and the reference body
+   velocities and feed-forward are formed with that yaw (:func:`companion.reference.body_reference`).
+   A large yaw error is thus removed at no more than ``rate_max``, and the plan never asks for
+   the yaw rates (several rad/s within the 1 s horizon, from the 50 N m box) at which the
+   quadratic yaw damping makes the RK4 step (dt = 0.05 s) unstable and the real-time
+   iteration's linearisation meaningless (the cause of ``QP failed: 1/2`` at large yaw errors).
+
+The L1 and the feed-forward use no yaw differences (the model's yaw enters only through
+R_zyx(psi) v_c, with v_c = 0 in the controller), so they need no wrapping.
+
 Configuration: :func:`load_controller_config` reads one preset of ``config/controller.yaml``.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.config import ConfigError, read_yaml
+from companion.config import ConfigError, Section, read_yaml
 from companion.l1 import L1Adaptive, L1Config, parse_l1_config
 from companion.model import NU, NX, Vehicle, inverse_dynamics, load_vehicle
 from companion.nmpc import (NMPC, OCP, FastCall, NMPCConfig, RtiBackend, compiled,
                             parse_nmpc_config)
-from companion.reference import HoldAfter, Reference, Trajectory
+from companion.reference import (HoldAfter, Reference, Trajectory, body_reference, near_angle,
+                                 rotate_z)
 
 __all__ = ["ControllerConfig", "ControlResult", "TrackingController", "load_controller_config",
-           "preset_names", "build_controller_code", "feedforward_function", "CONTROLLER_FILE"]
+           "preset_names", "build_controller_code", "feedforward_function", "CONTROLLER_FILE",
+           "YawConfig", "parse_yaw_config", "govern_yaw", "continuous_heading"]
 
 CONTROLLER_FILE = "controller.yaml"
+
+
+@dataclass(frozen=True)
+class YawConfig:
+    """Heading handling (module doc): the yaw reference's rate limit from the current heading
+    (rad/s; 0 = off) and the hysteresis (rad) beyond pi before the heading is re-anchored."""
+
+    rate_max: float = 0.5
+    hysteresis: float = 0.5
+
+
+def parse_yaw_config(sec: Section) -> YawConfig:
+    sec.only(["rate_max", "hysteresis"])
+    d = YawConfig()
+    return YawConfig(rate_max=sec.number("rate_max", 0.0, 10.0, d.rate_max),
+                     hysteresis=sec.number("hysteresis", 0.0, math.pi, d.hysteresis))
 
 
 @dataclass(frozen=True)
@@ -48,12 +87,14 @@ class ControllerConfig:
     nmpc: NMPCConfig
     l1: L1Config
     source: str = ""
+    yaw: YawConfig = field(default_factory=YawConfig)
 
     def as_dict(self) -> dict:
         """Plain data for JSON reports."""
         return {"preset": self.preset, "control_dt": self.control_dt,
                 "nmpc_every": self.nmpc_every, "nmpc": dataclasses.asdict(self.nmpc),
-                "l1": dataclasses.asdict(self.l1), "source": self.source}
+                "l1": dataclasses.asdict(self.l1), "yaw": dataclasses.asdict(self.yaw),
+                "source": self.source}
 
 
 def preset_names(path: str | os.PathLike[str] = CONTROLLER_FILE) -> list[str]:
@@ -67,7 +108,7 @@ def load_controller_config(path: str | os.PathLike[str] = CONTROLLER_FILE,
     if preset not in root.data:
         raise ConfigError(f"{root.file}: unknown preset {preset!r} (known: {', '.join(root.keys())})")
     sec = root.section(preset)
-    sec.only(["control_dt", "nmpc", "l1"])
+    sec.only(["control_dt", "nmpc", "l1", "yaw"])
     control_dt = sec.number("control_dt", 0.0, 1.0, lo_open=True)
     nmpc = parse_nmpc_config(sec.section("nmpc"))
     every = round(nmpc.dt / control_dt)
@@ -75,7 +116,8 @@ def load_controller_config(path: str | os.PathLike[str] = CONTROLLER_FILE,
         raise sec.section("nmpc").fail(
             "dt", f"= {nmpc.dt:g}: must be a whole multiple of control_dt = {control_dt:g}")
     l1 = parse_l1_config(sec.section("l1"))
-    return ControllerConfig(preset, control_dt, every, nmpc, l1, root.file)
+    yaw = parse_yaw_config(sec.section("yaw", {}))
+    return ControllerConfig(preset, control_dt, every, nmpc, l1, root.file, yaw)
 
 
 @dataclass
@@ -92,9 +134,49 @@ class ControlResult:
     solved: bool = False     # this tick ran the NMPC
 
 
+def govern_yaw(psi_ref: np.ndarray, r_ref: np.ndarray, r_dot_ref: np.ndarray, psi_now: float,
+               t_nodes: np.ndarray, rate_max: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The yaw reference along the horizon, rate-limited from the current heading::
+
+        psi_k = psi_now + clip(psi_R,k - psi_now, -rate_max t_k, rate_max t_k)
+
+    (``t_k`` the node times from now). Where the clip is active the reference moves at
+    ``+-rate_max`` (``r_k = +-rate_max``, ``r'_k = 0``); elsewhere it is the reference's own.
+    ``rate_max = 0`` turns the limit off. Inputs are continuous angles (not wrapped)."""
+    if rate_max <= 0.0:
+        return psi_ref, r_ref, r_dot_ref
+    lim = rate_max * t_nodes
+    d = psi_ref - psi_now
+    hi, lo = d > lim, d < -lim
+    if not (hi.any() or lo.any()):
+        return psi_ref, r_ref, r_dot_ref
+    clipped = hi | lo
+    psi = psi_now + np.clip(d, -lim, lim)
+    r = np.where(hi, rate_max, np.where(lo, -rate_max, r_ref))
+    return psi, r, np.where(clipped, 0.0, r_dot_ref)
+
+
+def continuous_heading(psi_meas: float, psi_prev: float | None, psi_ref: float,
+                       hysteresis: float) -> tuple[float, bool]:
+    """The measured yaw (any branch, e.g. [-pi, pi]) as a continuous heading near the reference:
+
+        psi_c = psi_prev + wrap(psi_meas - psi_prev)          (continuous with the last one)
+        if psi_prev is None or |psi_c - psi_ref| > pi + hysteresis:
+            psi_c = psi_ref + wrap(psi_meas - psi_ref)        (re-anchored: ``True`` returned)
+
+    The hysteresis keeps a vehicle whose yaw error hovers near +-pi from flipping between the
+    two ways round at each solve."""
+    if psi_prev is not None:
+        c = float(near_angle(psi_meas, psi_prev))
+        if abs(c - psi_ref) <= math.pi + hysteresis:
+            return c, False
+    return float(near_angle(psi_meas, psi_ref)), psi_prev is not None
+
+
 class _AxesState:
-    """:meth:`Reference.state` of a :class:`Trajectory` (optionally inside a
-    :class:`HoldAfter`) for all three axes at once: the same arithmetic as
+    """:meth:`Reference.sample` and :meth:`Reference.yaw` of a :class:`Trajectory` (optionally
+    inside a :class:`HoldAfter`) for all three axes at once: the same arithmetic as
     :meth:`companion.reference.Axis.derivs`, in the same order, so the numbers are identical,
     without the per-axis Python loop (this runs on every NMPC solve)."""
 
@@ -109,6 +191,8 @@ class _AxesState:
         self.k_v = np.array([a.amp * a.omega if a.fn == "sin" else -a.amp * a.omega for a in ax])
         self.k_a = np.array([-a.amp * a.omega ** 2 for a in ax])
         self.origin = np.asarray(traj.origin, dtype=float)
+        self.heading = float(traj.heading)
+        self.psi = traj.psi
         self.t_end = t_end
 
     @staticmethod
@@ -119,26 +203,29 @@ class _AxesState:
             return _AxesState(ref.inner, float(ref.t_end))
         return None
 
-    def state(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(p, v, a, psi, r, r_dot) at the times ``t`` (n,): earth frame and yaw."""
         tt = t if self.t_end is None else np.minimum(t, self.t_end)
         tc = tt[:, None]
         wt = self.omega * tc
         s, c = np.sin(wt), np.cos(wt)
         fp = np.where(self.is_sin, s, c)          # the function itself
         fv = np.where(self.is_sin, c, s)          # what its derivative is made of
-        p = self.offset + self.rate * tc + self.k_p * fp + self.origin
+        p = self.offset + self.rate * tc + self.k_p * fp
         v = self.rate + self.k_v * fv
         a = self.k_a * fp
+        if self.heading != 0.0:
+            p, v, a = (rotate_z(q, self.heading) for q in (p, v, a))
+        p = p + self.origin
+        psi, r, rd = self.psi.derivs(tt)
+        psi = np.broadcast_to(psi + self.heading, t.shape).astype(float)
+        r = np.broadcast_to(r, t.shape).astype(float)
+        rd = np.broadcast_to(rd, t.shape).astype(float)
         if self.t_end is not None:
-            after = (t > self.t_end)[:, None]
-            v, a = np.where(after, 0.0, v), np.where(after, 0.0, a)
-        n = t.shape[0]
-        x = np.zeros((n, NX))
-        x[:, 0:3] = p
-        x[:, 6:9] = v
-        nu_dot = np.zeros((n, NU))
-        nu_dot[:, 0:3] = a
-        return x, nu_dot
+            after = t > self.t_end
+            v, a = np.where(after[:, None], 0.0, v), np.where(after[:, None], 0.0, a)
+            r, rd = np.where(after, 0.0, r), np.where(after, 0.0, rd)
+        return p, v, a, psi, r, rd
 
 
 class TrackingController:
@@ -166,16 +253,28 @@ class TrackingController:
         self.tau_b = np.zeros(NU)
         self._status = "not solved"
         self._ok = True
+        self._psi_prev: float | None = None    # the continuous heading of the last solve
+        self.reanchored = 0                    # times the heading was re-anchored (module doc)
 
-    def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Reference states at the NMPC nodes (N+1, 12) and reference inputs (N, 6)."""
+    def _sample(self, ts: np.ndarray) -> tuple[np.ndarray, ...]:
         if self.trajectory is not self._ref_for:
             self._ref_for, self._ref_fast = self.trajectory, _AxesState.of(self.trajectory)
-        ts = t + self._node_offsets
         if self._ref_fast is not None:
-            x_ref, nu_dot = self._ref_fast.state(ts)
-        else:
-            x_ref, nu_dot = self.trajectory.state(ts)
+            return self._ref_fast.sample(ts)
+        return self.trajectory.sample(ts) + self.trajectory.yaw(ts)
+
+    def reference(self, t: float, psi: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Reference states at the NMPC nodes (N+1, 12) and reference inputs (N, 6); with
+        ``psi`` (the current continuous heading) the yaw is rate-limited from it (:func:`govern_yaw`)."""
+        return self._reference(t + self._node_offsets, psi, self._sample(t + self._node_offsets))
+
+    def _reference(self, ts: np.ndarray, psi: float | None, sampled: tuple[np.ndarray, ...]
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        p, v, a, psi_r, r, rd = sampled
+        if psi is not None:
+            psi_r, r, rd = govern_yaw(psi_r, r, rd, psi, self._node_offsets,
+                                      self.config.yaw.rate_max)
+        x_ref, nu_dot = body_reference(p, v, a, psi_r, r, rd)
         N = self.config.nmpc.N
         if self.config.nmpc.input_cost == "feedforward":
             # the map's (12, N) and (6, N) inputs, column-major, are the rows of x_ref, nu_dot
@@ -201,8 +300,19 @@ class TrackingController:
             tau_l1, sigma_hat = np.zeros(NU), np.zeros(NU)
         solve_ms, solved = 0.0, False
         if self._tick % self.config.nmpc_every == 0:
-            x_ref, tau_ref = self.reference(t)
-            r = self.nmpc.solve(t, x, x_ref, tau_ref)
+            ts = t + self._node_offsets
+            sampled = self._sample(ts)
+            psi_c, jumped = continuous_heading(float(x[5]), self._psi_prev, float(sampled[3][0]),
+                                               self.config.yaw.hysteresis)
+            if jumped:
+                # re-anchored by 2 pi: the stored plan is on the other branch; start cold
+                self.nmpc.reset()
+                self.reanchored += 1
+            self._psi_prev = psi_c
+            x0 = x.copy()
+            x0[5] = psi_c
+            x_ref, tau_ref = self._reference(ts, psi_c, sampled)
+            r = self.nmpc.solve(t, x0, x_ref, tau_ref)
             solve_ms, solved = r.solve_ms, True
             self._ok, self._status = r.ok, r.status
             if r.ok:

@@ -128,8 +128,12 @@ def _load_profile_file(path: str | os.PathLike[str]) -> ParamProfile:
     if root.has("params"):
         psec = root.section("params")
         for key in psec.keys():
-            for spec in _expand(psec, key):
-                specs = [s for s in specs if s.name != spec.name] + [spec]
+            for spec in _expand(psec, key):   # a base parameter keeps its index, new ones append
+                names_now = [s.name for s in specs]
+                if spec.name in names_now:
+                    specs[names_now.index(spec.name)] = spec
+                else:
+                    specs.append(spec)
     names = {s.name for s in specs}
     ren = root.section("rename", {})
     for old in ren.keys():

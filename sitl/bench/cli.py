@@ -24,6 +24,7 @@ BENCHES: dict[str, str] = {
     "solver": "sitl.bench.solver",
     "loop": "sitl.bench.loop",
     "faults": "sitl.bench.faults",
+    "ardusub": "sitl.bench.ardusub",
 }
 
 

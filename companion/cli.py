@@ -19,12 +19,15 @@ from typing import Any
 
 import numpy as np
 
+from companion import cliargs
 from companion.config import ConfigError
+from companion.console import setup_logging
+from companion.handback import SafeModeRequest
 from companion.link import Link, LinkError, PWM_NEUTRAL
 from companion.loop import RateLoop
 from companion.preflight import MOTOR_FUNCTION_BASE, RCIN_FUNCTION_BASE, PreflightError
 from companion.sdnotify import Notifier
-from companion.settings import load_companion_config
+from companion.settings import OUTPUTS, PRESETS, TRAJECTORIES, load_companion_config
 
 __all__ = ["main", "run_service", "restore_vehicle"]
 
@@ -32,38 +35,52 @@ log = logging.getLogger("rov-companion")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="companion.yaml",
+    p.add_argument("--config", default="companion.yaml", metavar="FILE",
                    help="service config (default: config/companion.yaml; /etc/rov-companion/companion.yaml on the Pi)")
-    p.add_argument("--connect", default=None,
+    p.add_argument("--connect", default=None, metavar="URL",
                    help="pymavlink connection string (BlueOS: tcp:127.0.0.1:5777, rov-sitl: tcp:127.0.0.1:5760)")
-    p.add_argument("--source-system", type=int, default=None, help="MAVLink system id to send as (default 255)")
+    p.add_argument("--source-system", type=cliargs.int_in(1, 255, "a MAVLink system id"), default=None,
+                   metavar="ID", help="MAVLink system id to send as, 1-255 (default: link.source_system, 255)")
     p.add_argument("--signing-key", metavar="FILE", default=None,
                    help="MAVLink 2 signing key file (mode 600; overrides link.signing_key): sign what "
                         "is sent, refuse unsigned or wrongly signed vehicle frames")
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rov-companion", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command")
-    run = sub.add_parser("run", help="run the service (default)")
+    presets = cliargs.known_names("controller.yaml", PRESETS)
+    parser = cliargs.Parser(prog="rov-companion", description=cliargs.plain(__doc__.splitlines()[0]))
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND",
+                                help="run (the default), build or restore-vehicle")
+    run = sub.add_parser("run", help="run the service (default)",
+                         description="run the autopilot service (the default command)")
     for p in (parser, run):
         _common(p)
         p.add_argument("--engage-now", action="store_true",
                        help="engage once as soon as the vehicle is armed (bench use), instead of on GUIDED")
         p.add_argument("--rerun", nargs="+", metavar=("spawn|save|connect", "ARG"), default=None,
-                       help="live telemetry: 'spawn', 'save FILE.rrd' or 'connect URL'")
-        p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-        p.add_argument("--trajectory", default=None, help="override mission.trajectory")
-        p.add_argument("--preset", default=None, help="override controller.preset")
+                       action=cliargs.RerunSpec,
+                       help="live telemetry: 'spawn', 'save FILE.rrd' (its folder must exist) or "
+                            "'connect [URL]'")
+        p.add_argument("--duration", type=cliargs.positive_float, default=None, metavar="S",
+                       help="stop after S seconds (> 0; default: run until SIGTERM)")
+        p.add_argument("--trajectory", default=None, choices=TRAJECTORIES, metavar="NAME",
+                       help=cliargs.choices_help("override mission.trajectory", TRAJECTORIES))
+        p.add_argument("--preset", default=None, choices=presets, metavar="NAME",
+                       help=cliargs.choices_help("override controller.preset", presets))
         p.add_argument("--no-l1", action="store_true", help="NMPC alone")
-        p.add_argument("--output", choices=["passthrough", "mixer"], default=None)
-        p.add_argument("--status-period", type=float, default=1.0, help="s between status lines (0: none)")
-    b = sub.add_parser("build", help="compile the NMPC code ahead of time (cached on disk)")
+        p.add_argument("--output", choices=OUTPUTS, default=None,
+                       help=cliargs.choices_help("override output.mode", OUTPUTS))
+        p.add_argument("--status-period", type=cliargs.non_negative_float, default=1.0, metavar="S",
+                       help="s between status lines (default 1; 0: none)")
+    b = sub.add_parser("build", help="compile the NMPC code ahead of time (cached on disk)",
+                       description="compile the NMPC code ahead of time (cached on disk)")
     _common(b)
-    r = sub.add_parser("restore-vehicle", help="put SERVO1..8_FUNCTION back to Motor1..8 after a crash")
+    r = sub.add_parser("restore-vehicle", help="put SERVO1..8_FUNCTION back to Motor1..8 after a crash",
+                       description="put SERVO1..8_FUNCTION back to Motor1..8 after a crash")
     _common(r)
-    r.add_argument("--timeout", type=float, default=10.0)
+    r.add_argument("--timeout", type=cliargs.positive_float, default=10.0, metavar="S",
+                   help="s to wait for the vehicle (default 10)")
     return parser
 
 
@@ -90,13 +107,38 @@ def _telemetry(spec: list[str] | None):
     return RerunTelemetry.from_spec(spec)
 
 
+def status_text(companion: Any, rep: Any, overruns: int) -> str:
+    """The one-line status, in the pilot's words: supervisor mode, armed, the vehicle's mode,
+    position, tracking error, loop overruns."""
+    from companion.settings import mode_name
+
+    vm = companion.vehicle_mode
+    err = ""
+    if rep.x_ref is not None and rep.x is not None:
+        err = f"  error {np.linalg.norm(rep.x[:3] - rep.x_ref[:3]):.3f} m"
+    pos = "-" if rep.x is None or not companion.estimator.has_position else \
+        np.array2string(rep.x[:3], precision=2, floatmode="fixed")
+    return (f"{companion.supervisor.mode.value:9s} {'armed' if companion.armed else 'disarmed':8s} "
+            f"{mode_name(vm) if vm is not None else '-':8s} pos {pos}{err}  overruns {overruns}")
+
+
 def run_service(args: argparse.Namespace) -> int:
+    from companion.console import StatusLine
     from companion.service import Companion
+    from companion.settings import mode_name
     from companion.supervisor import Mode
 
     cfg = _load(args)
     companion = Companion(cfg, engage_now=args.engage_now, telemetry=_telemetry(args.rerun))
     notifier = Notifier()
+
+    def keepalive() -> None:     # a long first compile under systemd: still starting, not hung
+        notifier.send("EXTEND_TIMEOUT_USEC=10000000")
+        notifier.watchdog()
+
+    notifier.status("building the controller")
+    companion.build.keepalive = keepalive
+    companion.prepare(StatusLine())
     companion.link.keepalive = notifier.watchdog      # alive (not healthy) while a wait blocks
     stop = {"signal": None}
 
@@ -107,6 +149,7 @@ def run_service(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     start = time.monotonic()
+    status = StatusLine(every=args.status_period or 1.0)
     last_status = [-1e9]
 
     def tick(now: float) -> None:
@@ -116,19 +159,12 @@ def run_service(args: argparse.Namespace) -> int:
         if companion.blocking_work:
             companion.blocking_work = False
             loop.resync()
-        healthy = companion.link.is_open and companion.supervisor.mode not in (Mode.WAIT_LINK, Mode.FAILSAFE)
-        if healthy:
-            notifier.watchdog()
-        if args.status_period and now - last_status[0] >= args.status_period:
+        notifier.watchdog()       # the loop is alive, whatever the mode (waiting for a link too)
+        if args.status_period and now - last_status[0] >= min(args.status_period, 0.2):
             last_status[0] = now
-            err = ""
-            if rep.x_ref is not None and rep.x is not None:
-                err = f" err {np.linalg.norm(rep.x[:3] - rep.x_ref[:3]):.3f} m"
-            line = (f"{companion.supervisor.mode.value:9s} armed={int(companion.armed)} "
-                    f"pos={np.round(rep.x[:3], 2) if rep.x is not None else '-'}{err} "
-                    f"overruns={loop.stats.overruns}")
+            line = status_text(companion, rep, loop.stats.overruns)
+            status.show(line)
             notifier.status(line)
-            print(line, file=sys.stderr, flush=True)
 
     def should_stop() -> bool:
         if not companion.stop_requested:
@@ -139,28 +175,37 @@ def run_service(args: argparse.Namespace) -> int:
 
     loop = RateLoop(cfg.period, tick, should_stop=should_stop)
     notifier.ready()
-    log.info("rov-companion: %s at %.0f Hz, output %s, engage %s", cfg.connect, cfg.rate_hz, cfg.output,
-             "now" if args.engage_now else f"on mode {cfg.engage_mode}")
+    notifier.status(f"waiting for the autopilot on {cfg.connect}")
+    log.info("connecting to %s at %.0f Hz, output %s, engage %s", cfg.connect, cfg.rate_hz, cfg.output,
+             "as soon as the vehicle is armed" if args.engage_now
+             else f"when the pilot selects {mode_name(cfg.engage_mode)} while armed")
     try:
         loop.run(max_seconds=(args.duration + 10.0) if args.duration is not None else None)
     finally:
         notifier.stopping()
         companion.shutdown()
+        status.close()
         if companion.telemetry is not None:
             companion.telemetry.close()
     st = loop.stats
     durations = np.array(st.durations) * 1e3 if st.durations else np.zeros(1)
+    releases = ", ".join(f"{c} x{n}" for c, n in companion.counters.releases.items()) or "none"
+    unsigned, bad_sig = companion.link.refused
     print(f"rov-companion: {st.ticks} ticks, {st.overruns} overruns, tick median "
           f"{np.median(durations):.2f} ms p99 {np.percentile(durations, 99):.2f} ms, "
           f"solver failures {companion.counters.solver_failures}, telemetry rejected "
-          f"{companion.estimator.rejected}, releases {companion.counters.releases}, link bad frames "
-          f"{companion.link.bad_frames} foreign {companion.link.foreign} refused by signing "
-          f"(unsigned, bad signature) {companion.link.refused}", file=sys.stderr)
+          f"{companion.estimator.rejected}, releases: {releases}; link: {companion.link.bad_frames} bad "
+          f"frames, {companion.link.foreign} from other systems, {unsigned} unsigned and {bad_sig} "
+          f"wrongly signed refused", file=sys.stderr)
     return 0
 
 
 def restore_vehicle(args: argparse.Namespace) -> int:
-    """Neutral on channels 9-16, then SERVO1..8_FUNCTION from RCIN9..16 back to Motor1..8."""
+    """Neutral on channels 9-16; the vehicle disarmed or in MANUAL (asked for, and confirmed);
+    then SERVO1..8_FUNCTION from RCIN9..16 back to Motor1..8."""
+    from companion.service import ARMED_FLAG
+    from companion.settings import mode_name
+
     cfg = _load(args)
     link = Link(cfg.connect, source_system=cfg.source_system, target_system=cfg.target_system,
                 target_component=cfg.target_component, signing_key=cfg.signing_key)
@@ -185,6 +230,21 @@ def restore_vehicle(args: argparse.Namespace) -> int:
             print("rov-companion: SERVO1..8_FUNCTION already drive Motor1..8: nothing to restore")
             return 0
         link.send_motor_pwm({ch: PWM_NEUTRAL for ch in range(9, 17)})
+        # ArduSub gets its motors back only disarmed or in MANUAL: armed in GUIDED it would fly
+        # them to its stale target (companion.handback)
+        request = SafeModeRequest(link, cfg.release_mode)
+
+        def safe() -> bool:
+            hb = link.vehicle_heartbeat
+            return request.step(time.monotonic(), bool(hb.base_mode & ARMED_FLAG), int(hb.custom_mode))
+
+        if not link.wait(safe, args.timeout / 2, on_message=request.on_message):
+            hb = link.vehicle_heartbeat
+            print(f"rov-companion: error: the vehicle is armed in {mode_name(int(hb.custom_mode))} and did not "
+                  f"switch to {mode_name(cfg.release_mode)}: not giving ArduSub its motors back (it would fly "
+                  f"them); select {mode_name(cfg.release_mode)} or disarm, then run restore-vehicle again",
+                  file=sys.stderr)
+            return 1
         ok = link.write_params(fix, timeout=args.timeout / 2)
         link.release_channels(range(9, 17))
         if not ok:
@@ -209,8 +269,7 @@ def build(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    setup_logging(logging.DEBUG if args.verbose else logging.INFO)
     try:
         if args.command == "build":
             return build(args)

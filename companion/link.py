@@ -78,6 +78,7 @@ class Link:
         self.clock = clock
         self.conn: Any = None
         self._last_hb_sent = -math.inf
+        self.sent_heartbeats = 0
         self.last_vehicle_heartbeat = -math.inf
         self.vehicle_heartbeat: Any = None
         self.params: dict[str, float] = {}
@@ -198,8 +199,9 @@ class Link:
             self._last_hb_sent = now
             if self.signing_key is not None and self.conn is not None:
                 refresh_timestamp(self.conn.mav)
-            self._send("heartbeat_send", mavutil.mavlink.MAV_TYPE_GCS,
-                       mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavutil.mavlink.MAV_STATE_ACTIVE)
+            if self._send("heartbeat_send", mavutil.mavlink.MAV_TYPE_GCS,
+                          mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavutil.mavlink.MAV_STATE_ACTIVE):
+                self.sent_heartbeats += 1
 
     def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
         interval = -1 if rate_hz <= 0 else int(1e6 / rate_hz)

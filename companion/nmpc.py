@@ -12,7 +12,7 @@ Optimal control problem at each solve, with nodes ``k = 0..N`` spaced ``dt`` apa
 - ``Q1`` (6x6, diagonal) weighs the pose error, ``eta = [x y z phi theta psi]``.
 - ``R`` is ``Q2``, in one of two units (``input_weight_units``): ``newton`` uses Q2 on tau in N
   and N m as printed; ``normalised`` uses Q2 on tau / tau_max, i.e. ``R = Q2 / tau_max^2``
-  (paper-notes: Q2 = 20 I on raw newtons leaves the vehicle barely willing to move).
+  (docs/paper-notes.md: Q2 = 20 I on raw newtons leaves the vehicle barely willing to move).
 - ``tau_R`` is zero (``input_cost: absolute``, the paper's ``|tau|^2_Q2``) or the inverse-dynamics
   feed-forward along the reference (``input_cost: feedforward``): the cost then penalises only
   the wrench beyond what the model needs to follow the reference, which removes the lag that the
@@ -49,6 +49,7 @@ import shutil
 import subprocess
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -61,7 +62,7 @@ from companion.config import Section
 from companion.model import NU, NX, Vehicle, rk4
 
 __all__ = ["NMPCConfig", "NMPCResult", "NMPC", "OCP", "IpoptBackend", "RtiBackend", "BACKENDS",
-           "parse_nmpc_config", "riccati_terminal", "shooting_step", "compiled", "cache_dir",
+           "parse_nmpc_config", "riccati_terminal", "shooting_step", "compiled", "compile_watch", "cache_dir",
            "FastCall",
            "STATE_NAMES"]
 
@@ -339,6 +340,27 @@ class IpoptBackend:
 # ---------------------------------------------------------------------------------------------
 _warned_no_compiler = False
 
+#: bytes of generated C that gcc -O1 compiles per second on the machine that last compiled
+#: (kept in the cache folder, so the estimate shown on a first run is this machine's own)
+_DEFAULT_COMPILE_RATE = 1.2e5   # measured on a 2-core x86 VM
+_RATE_FILE = "compile_rate.txt"
+
+#: called about 4 times a second while a compile runs, with (function name, elapsed s, estimate s)
+CompileWatch = Callable[[str, float, float], None]
+_watch: CompileWatch | None = None
+
+
+@contextmanager
+def compile_watch(callback: CompileWatch):
+    """Within the block, ``callback(name, elapsed_s, estimate_s)`` is called while code compiles
+    (progress for a person, and a keep-alive for a watchdog)."""
+    global _watch
+    previous, _watch = _watch, callback
+    try:
+        yield
+    finally:
+        _watch = previous
+
 
 def cache_dir() -> Path:
     """Where compiled controller code lives: ``$ROV_CACHE_DIR`` or ``~/.cache/rov-companion``."""
@@ -346,13 +368,38 @@ def cache_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "rov-companion"
 
 
+def _compile_rate(d: Path) -> float:
+    try:
+        rate = float((d / _RATE_FILE).read_text().strip())
+    except (OSError, ValueError):
+        return _DEFAULT_COMPILE_RATE
+    return rate if math.isfinite(rate) and rate > 0 else _DEFAULT_COMPILE_RATE
+
+
+def _run_compiler(cmd: list[str], name: str, estimate: float) -> None:
+    """Run the compiler, calling the compile watch while it works; raise CalledProcessError."""
+    t0 = time.perf_counter()
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:
+        while True:
+            try:
+                out, err = proc.communicate(timeout=0.25)
+                break
+            except subprocess.TimeoutExpired:
+                if _watch is not None:
+                    _watch(name, time.perf_counter() - t0, estimate)
+    if proc.returncode:
+        raise subprocess.CalledProcessError(proc.returncode, cmd, out, err)
+
+
 def compiled(fn: ca.Function, *, flags: tuple[str, ...] = ("-O1",),
              compiler: str | None = None) -> tuple[ca.Function, dict]:
     """``fn`` as C compiled with the system compiler, cached under a key of its serialised
     graph (model + config), the CasADi version and the flags; reused on later starts.
 
-    With no compiler (or a failed compile) the interpreted ``fn`` is returned and one warning
-    logged. Returns (function, info) with info = {"compiled", "cached", "compile_s", "path"}.
+    A compile (a first run for this vehicle and config) is announced with its expected time;
+    :func:`compile_watch` follows it. With no compiler (or a failed compile) the interpreted
+    ``fn`` is returned and one warning logged. Returns (function, info) with
+    info = {"compiled", "cached", "compile_s", "path"}.
     """
     global _warned_no_compiler
     cc = compiler or os.environ.get("CC") or "gcc"
@@ -366,7 +413,8 @@ def compiled(fn: ca.Function, *, flags: tuple[str, ...] = ("-O1",),
         return ca.external(fn.name(), str(so)), info
     if shutil.which(cc) is None:
         if not _warned_no_compiler:
-            log.warning("no C compiler %r found: NMPC runs interpreted (slower)", cc)
+            log.warning("no C compiler %r found: the NMPC runs interpreted (slower); install gcc "
+                        "for the compiled fast path", cc)
             _warned_no_compiler = True
         return fn, info
     t0 = time.perf_counter()
@@ -377,16 +425,27 @@ def compiled(fn: ca.Function, *, flags: tuple[str, ...] = ("-O1",),
             cg = ca.CodeGenerator(src, {"with_header": False})
             cg.add(fn)
             cg.generate(tmp + os.sep)
+            size = (Path(tmp) / src).stat().st_size
+            estimate = size / _compile_rate(d)
+            log.log(logging.INFO if estimate >= 0.5 else logging.DEBUG,
+                    "compiling the controller for this vehicle (first run, about %.0f s): %s, "
+                    "%d kB of C, cached in %s", max(estimate, 1.0), fn.name(), size // 1000, d)
             out = Path(tmp) / so.name
-            subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", str(out), str(Path(tmp) / src),
-                            "-lm"], check=True, capture_output=True, text=True)
+            t_cc = time.perf_counter()
+            _run_compiler([cc, *flags, "-shared", "-fPIC", "-o", str(out), str(Path(tmp) / src),
+                           "-lm"], fn.name(), estimate)
+            took = time.perf_counter() - t_cc
             os.replace(out, so)  # atomic: a concurrent start sees all or nothing
+            if took > 0.05:
+                (d / _RATE_FILE).write_text(f"{size / took:.0f}\n")
     except (OSError, subprocess.CalledProcessError) as exc:
         msg = getattr(exc, "stderr", "") or str(exc)
         log.warning("compiling %s failed, running interpreted: %s", fn.name(),
                     msg.strip().splitlines()[-1] if msg.strip() else exc)
         return fn, info
     info.update(compiled=True, compile_s=time.perf_counter() - t0)
+    log.log(logging.INFO if info["compile_s"] >= 0.5 else logging.DEBUG,
+            "compiled %s in %.1f s", fn.name(), info["compile_s"])
     return ca.external(fn.name(), str(so)), info
 
 

@@ -18,6 +18,7 @@ import math
 import time
 
 import numpy as np
+from pymavlink import mavutil
 
 from companion.link import PWM_NEUTRAL, Link
 from companion.mixer import ChannelMapper
@@ -151,7 +152,6 @@ class MixerOutput:
 
     CHANNELS = (1, 2, 3, 4, 5, 6)
     MANUAL = 19
-    MAV_CMD_DO_SET_MODE = 176
 
     def __init__(self, link: Link, mapper: "ChannelMapper", *, mode_timeout: float = 2.0) -> None:
         self.link = link
@@ -173,7 +173,8 @@ class MixerOutput:
         self.ready = False
         self.neutral()
         if self._vehicle_mode() != self.MANUAL:
-            self.link.command(self.MAV_CMD_DO_SET_MODE, 1, self.MANUAL)
+            self.link.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE,
+                              mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, self.MANUAL)
         self._deadline = now + self.mode_timeout
 
     def engage_step(self, now: float) -> bool | None:

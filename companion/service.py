@@ -18,6 +18,10 @@ from typing import Any, Callable
 import numpy as np
 
 from companion.allocation import Allocator
+from companion.build import ControllerBuild
+from companion.console import StatusLine
+from companion.handback import SafeModeRequest, handback_safe
+from companion.mission_check import MissionPlan, plan_mission
 from companion.control import (ControlResult, ControllerConfig, TrackingController,
                                load_controller_config)
 from companion.config import ConfigError
@@ -27,16 +31,43 @@ from companion.mixer import ChannelMapper
 from companion.output import NEUTRAL8, MixerOutput, PassthroughOutput
 from companion.preflight import (GCS_SYSID_NAMES, PARAMS_TO_READ, PreflightError, PreflightIncomplete,
                                  VehicleSetup, check_vehicle)
-from companion.settings import CompanionConfig, build_reference
+from companion.settings import CompanionConfig, build_reference, mode_name
 from companion.state import StateEstimator
 from companion.supervisor import Inputs, Mode, Supervisor
 from companion.thrusters import load_thrusters
 
-__all__ = ["Companion", "TickReport"]
+__all__ = ["Companion", "TickReport", "disarm_cause"]
 
 log = logging.getLogger(__name__)
 
 ARMED_FLAG = 128   # MAV_MODE_FLAG_SAFETY_ARMED
+
+#: what ArduSub says before it disarms or changes mode by itself (ArduSub/failsafe.cpp), as the
+#: pilot would name it
+_FAILSAFE_TEXTS = (("lost manual control", "pilot input failsafe"),
+                   ("heartbeat lost", "GCS failsafe"),
+                   ("leak", "leak failsafe"),
+                   ("ekf", "EKF failsafe"),
+                   ("battery", "battery failsafe"),
+                   ("internal error", "internal error"),
+                   ("crash", "crash check"))
+_TEXT_WINDOW = 3.0   # s: a statustext this recent explains a disarm
+
+
+def disarm_cause(texts: list[tuple[float, int, str]], now: float) -> str:
+    """Who disarmed the vehicle, from the STATUSTEXTs it sent in the last few seconds.
+
+    ``texts``: (time, severity, text). "vehicle disarmed by ArduSub: pilot input failsafe
+    ("Lost manual control")" when a failsafe text explains it, else a plain "vehicle disarmed".
+    """
+    for t, _sev, text in reversed(texts):
+        if now - t > _TEXT_WINDOW:
+            break
+        low = text.lower()
+        for key, name in _FAILSAFE_TEXTS:
+            if key in low:
+                return f'vehicle disarmed by ArduSub: {name} ("{text}")'
+    return "vehicle disarmed (by the pilot, or by ArduSub without saying why)"
 
 
 @dataclass
@@ -49,6 +80,10 @@ class TickReport:
     x_ref: np.ndarray | None = None
     tick_ms: float = 0.0
     latency_ms: float | None = None        # telemetry read (tick start) -> override handed to the socket
+
+
+class MissionRefused(RuntimeError):
+    """The mission does not fit the water, the limits or the thrusters from this pose."""
 
 
 @dataclass
@@ -113,9 +148,48 @@ class Companion:
         self._mission_started = False
         self._reboots_at_engage = 0
         self._release_started = 0.0
-        self._mode_cmd_sent = -math.inf
+        self.safe_mode = SafeModeRequest(self.link, cfg.release_mode)
+        self._handback_waiting_said = False
+        self._own_mode: int | None = None   # the mode the companion last asked ArduSub for
+        self._plan: MissionPlan | None = None
+        self._plan_at = -math.inf
         self._rates_checked = -math.inf
+        self._rates_low_since: float | None = None
+        self._rates_low_episodes = 0
+        self._rates_requested = -math.inf
+        self._waiting_for, self._waiting_since, self._waiting_warned = "", 0.0, False
         self.blocking_work = False   # set by a tick that did blocking setup (preflight)
+        self.build = ControllerBuild(self._make_controller)
+        self._was_armed = False
+        self.disarm_reason: str | None = None   # why the vehicle last disarmed, when it says
+        self._texts: list[tuple[float, int, str]] = []   # recent STATUSTEXT (time, severity, text)
+
+    # -- the controller ---------------------------------------------------------------------
+    def _make_controller(self) -> TrackingController:
+        # the reference is placed at engage time; this one only sizes the controller
+        return TrackingController(self.vehicle, self.controller_cfg,
+                                  build_reference(self.cfg, np.zeros(3)), use_l1=self.cfg.use_l1)
+
+    def prepare(self, status: StatusLine | None = None) -> None:
+        """Build the controller now (compile its code on a first run, else load it from the
+        cache), before any link is opened: a vehicle must never wait on a compile."""
+        t = time.monotonic()
+        self.controller = self.build.run(status)
+        log.info("controller ready (%s%s) in %.1f s", self.controller_cfg.preset,
+                 " + L1" if self.cfg.use_l1 else "", time.monotonic() - t)
+
+    def _controller_ready(self) -> bool:
+        """Adopt a background build once it is done; a failed build is a refusal to engage."""
+        if self.controller is not None:
+            return True
+        if self.build.ready:
+            self.controller = self.build.result
+            log.info("controller ready after %.1f s of building", self.build.seconds)
+            return True
+        if self.build.failed and not getattr(self, "_build_error_said", False):
+            self._build_error_said = True
+            log.error("the controller could not be built: %s", self.build.error)
+        return False
 
     # -- vehicle status from the heartbeat --------------------------------------------------
     @property
@@ -147,6 +221,8 @@ class Companion:
         self.estimator.reset()
         self._intervals_requested = False
         self._rates_checked = -math.inf
+        self._rates_low_since = None
+        self._rates_low_episodes = 0       # WARNING for the first on a link, INFO after
         self.setup = None
         self.link.params.clear()
         if self.output is not None:
@@ -161,7 +237,7 @@ class Companion:
         if self.cfg.servo_hz > 0:
             self.link.set_message_interval(m.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, self.cfg.servo_hz)
         self._intervals_requested = True
-        self._rates_checked = self.clock()
+        self._rates_requested = self.clock()
 
     def rates_ok(self, now: float) -> bool:
         """Telemetry arrives at >= 80 % of the requested rates (position only once it exists)."""
@@ -171,14 +247,25 @@ class Companion:
         return att and pos
 
     def _check_rates(self, now: float) -> None:
-        """A lost SET_MESSAGE_INTERVAL leaves a source at ArduSub's default rate: ask again."""
-        if now - self._rates_checked < 1.0:
-            return
+        """A lost SET_MESSAGE_INTERVAL, or a GCS (QGroundControl, MAVProxy) that set its own
+        stream rates, leaves a source slower than requested: ask again, twice a second, and say
+        so once per episode (at WARNING), not at every request."""
+        if now - self._rates_checked < 0.5 or now - self._rates_requested < 1.5:
+            return      # the 1 s rate window must first fill at the rates last asked for
         self._rates_checked = now
-        if not self.rates_ok(now):
-            log.info("telemetry below the requested rates (ATTITUDE %.1f Hz, LOCAL_POSITION_NED %.1f Hz):"
-                     " requesting again", self.estimator.att.rate(now), self.estimator.pos.rate(now))
-            self._request_rates()
+        if self.rates_ok(now):
+            if self._rates_low_since is not None:
+                log.info("telemetry back at the requested rates after %.1f s", now - self._rates_low_since)
+                self._rates_low_since = None
+            return
+        if self._rates_low_since is None:
+            self._rates_low_since = now
+            self._rates_low_episodes += 1
+            log.log(logging.WARNING if self._rates_low_episodes == 1 else logging.INFO,"telemetry below the requested rates (ATTITUDE %.0f of %.0f Hz, LOCAL_POSITION_NED "
+                        "%.0f of %.0f Hz; another GCS may have changed the stream rates): requesting them "
+                        "again", self.estimator.att.rate(now), self.cfg.attitude_hz,
+                        self.estimator.pos.rate(now), self.cfg.position_hz)
+        self._request_rates()
 
     def _handle(self, msg: Any, now: float) -> None:
         t = msg.get_type()
@@ -188,6 +275,26 @@ class Companion:
         elif t == "LOCAL_POSITION_NED":
             self.estimator.on_position(now, int(msg.time_boot_ms), msg.x, msg.y, msg.z,
                                        msg.vx, msg.vy, msg.vz)
+        elif t == "COMMAND_ACK":
+            self.safe_mode.on_message(msg)
+        elif t == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
+            text = "".join(ch if ch.isprintable() else "?" for ch in text.rstrip("\x00"))[:50]
+            sev = int(msg.severity)
+            self._texts = [e for e in self._texts if now - e[0] <= _TEXT_WINDOW][-15:]
+            self._texts.append((now, sev, text))
+            log.log(logging.WARNING if sev <= 4 else logging.INFO, "vehicle says: %s", text)
+
+    def _watch_arming(self, now: float) -> None:
+        """Say why the vehicle disarmed (a failsafe of ArduSub's, or the pilot)."""
+        armed = self.armed
+        if self._was_armed and not armed:
+            self.disarm_reason = disarm_cause(self._texts, now)
+            log.warning("%s", self.disarm_reason)
+        elif armed and not self._was_armed:
+            self.disarm_reason = None
+            log.info("vehicle armed")
+        self._was_armed = armed
 
     def _poll(self, now: float) -> None:
         for msg in self.link.poll():
@@ -210,10 +317,20 @@ class Companion:
             for sv in range(9, 17):
                 fn = got.get(f"SERVO{sv}_FUNCTION")
                 if fn is not None and 59 <= int(fn) <= 66:
-                    log.warning("preflight: SERVO%d_FUNCTION = %d (RCIN%d): that output will follow "
+                    log.info("preflight: SERVO%d_FUNCTION = %d (RCIN%d): that output will follow "
                                 "thruster %d's PWM while engaged", sv, int(fn), int(fn) - 50, int(fn) - 58)
         needs_restore = {f"SERVO{s}_FUNCTION": float(fn) for s, fn in setup.original_functions.items()
                          if got.get(f"SERVO{s}_FUNCTION") != float(fn)}
+        if needs_restore and not handback_safe(self.armed, self.vehicle_mode, self.cfg.release_mode):
+            # left in passthrough (a crash) while armed in a mode that flies by itself: the motors
+            # go back only once the vehicle is in MANUAL or disarmed; until then they get nothing
+            # from us and ArduSub drops them to 0 us after RC_OVERRIDE_TIME
+            self.safe_mode.step(self.clock(), self.armed, self.vehicle_mode)
+            self._own_mode = self.cfg.release_mode
+            raise PreflightIncomplete(
+                f"preflight: SERVO functions were left in passthrough and the vehicle is armed in "
+                f"{mode_name(self.vehicle_mode or 0)}: asking for {mode_name(self.cfg.release_mode)} "
+                f"before ArduSub gets its motors back")
         if needs_restore:
             log.warning("preflight: restoring SERVO functions left in passthrough: %s", needs_restore)
             if not self.link.write_params(needs_restore, timeout=self.cfg.param_timeout * 2):
@@ -228,11 +345,8 @@ class Companion:
         else:
             self.output = MixerOutput(self.link, ChannelMapper(self.thrusters.with_directions(dirs)),
                                       mode_timeout=self.cfg.param_timeout)
-        if self.controller is None:
-            # built once (CasADi setup takes a while); the reference is placed at engage time
-            self.controller = TrackingController(self.vehicle, self.controller_cfg,
-                                                 build_reference(self.cfg, np.zeros(3)),
-                                                 use_l1=self.cfg.use_l1)
+        if self.controller is None and not self.build.started:
+            self.build.start()     # not prepared before the link opened: build beside the loop
         self.blocking_work = True
         # Everything built so far (CasADi functions, compiled code, config) lives as long as the
         # service: keep it out of the garbage collector's scans so that collections during
@@ -244,13 +358,15 @@ class Companion:
         return setup
 
     # -- judgement ---------------------------------------------------------------------------
-    def _engage_requested(self, mode: Mode) -> bool:
+    def _engage_requested(self, mode: Mode, ready: bool) -> bool:
         vm = self.vehicle_mode
         if self.engage_now:
             if mode is Mode.STANDBY and not self._engage_used:
                 if not self.armed:               # --engage-now asks once the vehicle is armed
                     self._engage_latched = False
                     return False
+                if not ready and not self._engage_latched:
+                    return False                 # ... and the companion could engage at once
                 if self._engage_latched:
                     return True
                 self._engage_latched = True     # absent this tick, present from the next
@@ -263,6 +379,20 @@ class Companion:
         if isinstance(self.output, MixerOutput):
             active_modes.add(MixerOutput.MANUAL)   # the companion itself switched to MANUAL
         return self._engage_used and mode is Mode.ACTIVE and vm in active_modes
+
+    def _engage_requested_raw(self) -> bool:
+        """The pilot is in the engage mode (or --engage-now waits): a mission check is due."""
+        return self.engage_now or self.vehicle_mode == self.cfg.engage_mode
+
+    def _mission_plan(self, now: float, x: np.ndarray) -> MissionPlan:
+        """The mission placed at ``x``, checked against the water, the limits and the thrusters
+        (:mod:`companion.mission_check`); re-planned at most once a second while waiting."""
+        if self._plan is None or now - self._plan_at >= 1.0:
+            assert self.allocator is not None
+            self._plan = plan_mission(self.cfg, x, self.vehicle, self.allocator.wrench_limits())
+            self._plan_at = now
+            self.blocking_work = True     # tens of ms outside ACTIVE: setup, not a late tick
+        return self._plan
 
     def _limits(self, x: np.ndarray, active: bool) -> tuple[bool, str]:
         z = x[2]
@@ -291,17 +421,44 @@ class Companion:
             fresh = False      # do not engage on telemetry slower than requested
         # ACTIVE: the armed state only comes with the 1 Hz heartbeat, so be quicker (2 missed)
         hb_limit = min(self.cfg.heartbeat_timeout, 2.5) if mode is Mode.ACTIVE else self.cfg.heartbeat_timeout
+        if mode is Mode.STANDBY and limits_ok and self.armed and self.allocator is not None \
+                and self.estimator.has_position and self._engage_requested_raw():
+            plan = self._mission_plan(now, x)
+            if not plan.ok:
+                limits_ok, why = False, f"mission: {plan.reason}"
+        built = self._controller_ready()
+        waiting = next((why_ for ok, why_ in (
+            (built, "the controller is still being built"),
+            (fresh, "fresh telemetry at the requested rates"),
+            (self.estimator.has_position, "a position source (LOCAL_POSITION_NED)"),
+            (limits_ok, why)) if not ok), "")
+        ready = not waiting
+        if self.engage_now and mode is Mode.STANDBY and self.armed and not self._engage_used:
+            self._say_waiting(now, waiting)
         return Inputs(
             link_alive=self.link.is_open and self.link.heartbeat_age(now) < hb_limit,
             preflight_done=self.setup is not None,
             armed=self.armed,
-            engage_requested=self._engage_requested(mode),
+            engage_requested=self._engage_requested(mode, ready),
             telemetry_fresh=fresh,
             position_available=self.estimator.has_position,
             controller_ok=self._controller_ok,
+            controller_ready=built,
             limits_ok=limits_ok, limit_reason=why,
             stop_requested=self.stop_requested,
+            vehicle_mode=self.vehicle_mode, companion_mode=self._own_mode,
         )
+
+    def _say_waiting(self, now: float, why: str) -> None:
+        """--engage-now with the vehicle armed but the companion not ready: say for what, once
+        (INFO), and again at WARNING if it lasts (a normal start waits a moment for telemetry)."""
+        if why != self._waiting_for:
+            self._waiting_for, self._waiting_since, self._waiting_warned = why, now, False
+            if why:
+                log.info("engage waits for %s", why)
+        elif why and not self._waiting_warned and now - self._waiting_since > 3.0:
+            self._waiting_warned = True
+            log.warning("engage still waits for %s (%.0f s)", why, now - self._waiting_since)
 
     # -- the tick ----------------------------------------------------------------------------
     def tick(self, now: float | None = None) -> TickReport:
@@ -329,6 +486,7 @@ class Companion:
         self.counters.ticks += 1
         self._ensure_link(now)
         self._poll(now)
+        self._watch_arming(now)
         self.link.heartbeat_if_due(now)
         alive = self.link.is_open and self.link.heartbeat_age(now) < self.cfg.heartbeat_timeout
         if alive and not self._intervals_requested:
@@ -358,6 +516,8 @@ class Companion:
             if not self._releasing:
                 self._releasing = True
                 self._release_started = now
+                self._handback_waiting_said = False
+                self.safe_mode.reset()
                 cause = sup.release_cause
                 self.counters.releases[cause] = self.counters.releases.get(cause, 0) + 1
                 if self.output is not None:
@@ -395,25 +555,33 @@ class Companion:
         return report
 
     def _safe_mode_step(self, now: float, cause: str) -> bool:
-        """Before the SERVO functions go back, put the vehicle in ``output.release_mode``.
+        """Before the SERVO functions go back, the vehicle must be disarmed or in
+        ``output.release_mode`` (MANUAL), confirmed by its heartbeat (:mod:`companion.handback`).
 
         After a fault or a stop the vehicle is still in the engage mode (GUIDED), whose own
-        controller would fly back to its stale target the moment the motors are ArduSub's again;
-        MANUAL with no pilot input is neutral. A pilot's mode change or a disarm is respected.
-        Returns True once the restore may go ahead (mode confirmed, or 2 s without it).
+        controller would fly to its stale target the moment the motors are ArduSub's again;
+        MANUAL with no pilot input is neutral. Until it is confirmed the thrusters stay at
+        neutral, however long that takes (the release gives up only with the link). A pilot who
+        selected another mode has chosen who flies next: that is respected.
         """
-        if cause in ("pilot mode change", "disarmed") or self.vehicle_mode in (None, self.cfg.release_mode):
+        vm = self.vehicle_mode
+        if cause == "pilot mode change" and vm is not None and vm != self.cfg.engage_mode:
             return True
-        if now - self._release_started > 2.0:
+        if self.safe_mode.step(now, self.armed, vm):
             return True
-        if now - self._mode_cmd_sent >= 0.5:
-            self._mode_cmd_sent = now
-            self.link.command(176, 1, self.cfg.release_mode)     # MAV_CMD_DO_SET_MODE, custom mode
+        self._own_mode = self.cfg.release_mode
+        if now - self._release_started > 2.0 and not self._handback_waiting_said:
+            self._handback_waiting_said = True
+            log.warning("release: the vehicle has not confirmed %s (it is in %s, %s): thrusters held at "
+                        "neutral, SERVO functions not restored until it does or is disarmed",
+                        mode_name(self.cfg.release_mode), mode_name(vm) if vm is not None else "an unknown mode",
+                        "armed" if self.armed else "disarmed")
         return False
 
     def _engage(self, now: float, x: np.ndarray) -> None:
         """Engage: ask the output for control; the mission starts once the output is ready."""
         self._engaged_mode = self.vehicle_mode
+        self._own_mode = None
         self._engage_used = True
         self._reboots_at_engage = self.estimator.reboots
         self._origin = x[:3].copy()      # the radius limit is measured from here from the first tick
@@ -428,7 +596,13 @@ class Companion:
         self._origin = x[:3].copy()
         self._t0 = now
         self._mission_started = True
-        reference = build_reference(self.cfg, self._origin)
+        self.blocking_work = True    # the first solve is a cold start (converged SQP), not a tick
+        plan = plan_mission(self.cfg, x, self.vehicle, self.allocator.wrench_limits())
+        if not plan.ok:         # the vehicle moved while the output was confirmed
+            raise MissionRefused(plan.reason)
+        if plan.note:
+            log.info("%s", plan.note)
+        reference = plan.reference      # placed at the engage position and heading
         self.reference = reference
         assert self.controller is not None
         self.controller.trajectory = reference
@@ -456,7 +630,10 @@ class Companion:
         if ready is False:
             return self._fail(now, x, report, "output not confirmed in time (SERVO functions / MANUAL mode)")
         if not self._mission_started:
-            self._start_mission(now, x)
+            try:
+                self._start_mission(now, x)
+            except MissionRefused as exc:
+                return self._fail(now, x, report, f"mission refused: {exc}")
         t = now - self._t0
         report.x_ref = self.reference.state(t)[0]
         try:

@@ -9,13 +9,21 @@ import numpy as np
 
 from companion.config import ConfigError, Section, read_yaml, resolve
 from companion.link import LinkError, parse_endpoint
-from companion.reference import HoldAfter, Reference, load_trajectory, parse_waypoints
+from companion.reference import (Approach, HoldAfter, Reference, load_trajectory,
+                                 parse_waypoints)
 
-__all__ = ["CompanionConfig", "load_companion_config", "ARDUSUB_MODES", "build_reference"]
+__all__ = ["CompanionConfig", "load_companion_config", "ARDUSUB_MODES", "build_reference",
+           "TRAJECTORIES", "OUTPUTS", "PRESETS"]
 
-#: ArduSub custom_mode numbers (ArduSub/mode.h, ardusub-facts section 5)
+#: ArduSub custom_mode numbers (ArduSub/mode.h, docs/ardusub.md section 5)
 ARDUSUB_MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "CIRCLE": 7,
                  "SURFACE": 9, "POSHOLD": 16, "MANUAL": 19, "MOTOR_DETECT": 20, "SURFTRAK": 21}
+_MODE_NAMES = {v: k for k, v in ARDUSUB_MODES.items()}
+
+
+def mode_name(custom_mode: int) -> str:
+    """ArduSub's name for a custom_mode number (``4`` -> ``'GUIDED'``), or ``'mode N'``."""
+    return _MODE_NAMES.get(int(custom_mode), f"mode {int(custom_mode)}")
 
 
 @dataclass(frozen=True)
@@ -52,92 +60,173 @@ class CompanionConfig:
     use_l1: bool = True
     max_failed_solves: int = 3
     signing_key: str | None = None       # MAVLink 2 signing key file (companion.signing); None = off
+    mission_margin: float = 0.5          # m kept from the limits by the pre-engage check (mission_check)
+    wrench_fraction: float = 0.8         # of each axis' thruster wrench the mission's feed-forward may use
+    mission_fit: str = "refuse"          # a mission outside the depth envelope: refuse | shift (relative)
 
     @property
     def period(self) -> float:
         return 1.0 / self.rate_hz
 
 
-def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **overrides: object
-                          ) -> CompanionConfig:
-    """Read and validate the service config; ``overrides`` replace fields (command-line options)."""
-    root = read_yaml(path)
-    root.only(["vehicle", "link", "telemetry", "loop", "output", "engage", "limits", "mission",
-               "controller"])
-    link, tel, loop = root.section("link", {}), root.section("telemetry", {}), root.section("loop", {})
-    out, eng, lim = root.section("output", {}), root.section("engage", {}), root.section("limits", {})
-    mis, ctl = root.section("mission", {}), root.section("controller", {})
-    link.only(["connect", "source_system", "source_component", "target_system", "target_component",
-               "signing_key",
-               "heartbeat_timeout", "reconnect_period"])
-    tel.only(["attitude_hz", "position_hz", "servo_hz", "stale_after"])
-    loop.only(["rate_hz"])
-    out.only(["mode", "neutral_ticks", "param_timeout", "release_mode"])
-    eng.only(["mode"])
-    lim.only(["max_depth", "min_depth", "max_radius", "max_tilt"])
-    mis.only(["trajectory", "placement", "duration", "waypoints"])
-    ctl.only(["file", "preset", "l1", "max_failed_solves"])
-    connect = link.string("connect", "tcp:127.0.0.1:5777")
+#: mission.trajectory values: the entries of config/scenarios/trajectories.yaml and the waypoints
+TRAJECTORIES = ("sine", "helix", "hold", "waypoints")
+#: output.mode values
+OUTPUTS = ("passthrough", "mixer")
+#: mission.fit values (companion.mission_check)
+FITS = ("refuse", "shift")
+#: the presets of config/controller.yaml (the file itself is the authority: see _check_preset)
+PRESETS = ("paper", "tracking", "realtime")
+
+
+def _connect(sec: Section, key: str) -> str:
+    connect = sec.string(key, "tcp:127.0.0.1:5777")
     try:
         parse_endpoint(connect)
     except LinkError as exc:
-        raise link.fail("connect", str(exc)) from None
-    mode_name = eng.choice("mode", sorted(ARDUSUB_MODES), "GUIDED")
-    traj = mis.choice("trajectory", ["sine", "helix", "hold", "waypoints"], "sine")
-    if traj == "waypoints":
+        raise sec.fail(key, str(exc)) from None
+    return connect
+
+
+def _signing_key(sec: Section, key: str) -> str | os.PathLike[str] | None:
+    value = sec.data.get(key)
+    if value is None or isinstance(value, os.PathLike):
+        return value
+    return sec.string(key)
+
+
+def _mode(default: str) -> object:
+    return lambda s, k: ARDUSUB_MODES[s.choice(k, sorted(ARDUSUB_MODES), default)]
+
+
+#: CompanionConfig field -> (section of companion.yaml, key there, reader). Overrides (command-line
+#: options, test fixtures) go through the same reader as the file, so they are checked the same.
+_FIELDS: dict[str, tuple[str, str, object]] = {
+    "vehicle": ("", "vehicle", lambda s, k: s.string(k, "vehicle/bluerov2_heavy.yaml")),
+    "connect": ("link", "connect", _connect),
+    "source_system": ("link", "source_system", lambda s, k: s.integer(k, 1, 255, 255)),
+    "source_component": ("link", "source_component", lambda s, k: s.integer(k, 0, 255, 191)),
+    "target_system": ("link", "target_system", lambda s, k: s.integer(k, 1, 255, 1)),
+    "target_component": ("link", "target_component", lambda s, k: s.integer(k, 0, 255, 1)),
+    "heartbeat_timeout": ("link", "heartbeat_timeout", lambda s, k: s.number(k, 0.5, 10.0, 3.5)),
+    "reconnect_period": ("link", "reconnect_period", lambda s, k: s.number(k, 0.1, 60.0, 2.0)),
+    "signing_key": ("link", "signing_key", _signing_key),
+    "attitude_hz": ("telemetry", "attitude_hz", lambda s, k: s.number(k, 1.0, 100.0, 50.0)),
+    "position_hz": ("telemetry", "position_hz", lambda s, k: s.number(k, 1.0, 100.0, 50.0)),
+    "servo_hz": ("telemetry", "servo_hz", lambda s, k: s.number(k, 0.0, 50.0, 10.0)),
+    "stale_after": ("telemetry", "stale_after", lambda s, k: s.number(k, 0.02, 2.0, 0.3)),
+    "rate_hz": ("loop", "rate_hz", lambda s, k: s.number(k, 1.0, 200.0, 20.0)),
+    "output": ("output", "mode", lambda s, k: s.choice(k, OUTPUTS, "passthrough")),
+    "neutral_ticks": ("output", "neutral_ticks", lambda s, k: s.integer(k, 1, 100, 3)),
+    "param_timeout": ("output", "param_timeout", lambda s, k: s.number(k, 0.2, 30.0, 2.0)),
+    "release_mode": ("output", "release_mode", _mode("MANUAL")),
+    "engage_mode": ("engage", "mode", _mode("GUIDED")),
+    "max_depth": ("limits", "max_depth", lambda s, k: s.number(k, 0.0, 300.0, 100.0)),
+    "min_depth": ("limits", "min_depth", lambda s, k: s.number(k, -10.0, 300.0, -0.5)),
+    "max_radius": ("limits", "max_radius", lambda s, k: s.number(k, 0.1, 10000.0, 200.0)),
+    "max_tilt": ("limits", "max_tilt", lambda s, k: s.number(k, 0.05, 1.5, 1.0)),
+    "mission_margin": ("limits", "margin", lambda s, k: s.number(k, 0.0, 50.0, 0.5)),
+    "wrench_fraction": ("limits", "wrench_fraction",
+                        lambda s, k: s.number(k, 0.0, 1.0, 0.8, lo_open=True)),
+    "trajectory": ("mission", "trajectory", lambda s, k: s.choice(k, TRAJECTORIES, "sine")),
+    "placement": ("mission", "placement", lambda s, k: s.choice(k, ["relative", "absolute"], "relative")),
+    "duration": ("mission", "duration", lambda s, k: s.number(k, 0.0, 1e6, 100.0)),
+    "mission_fit": ("mission", "fit", lambda s, k: s.choice(k, FITS, "refuse")),
+    "controller_file": ("controller", "file", lambda s, k: s.string(k, "controller.yaml")),
+    "controller_preset": ("controller", "preset", lambda s, k: s.string(k, "tracking")),
+    "use_l1": ("controller", "l1", lambda s, k: s.boolean(k, True)),
+    "max_failed_solves": ("controller", "max_failed_solves", lambda s, k: s.integer(k, 0, 20, 3)),
+}
+
+#: how an override names itself in an error (it is not in the file)
+OVERRIDE = "override"
+
+
+def _check_preset(cfg: dict[str, object], where: Section, key: str) -> None:
+    """controller.preset must be a preset of the controller file (one line otherwise)."""
+    controller = read_yaml(str(cfg["controller_file"]))
+    known = controller.keys()
+    if cfg["controller_preset"] not in known:
+        raise where.fail(key, f"= {cfg['controller_preset']!r}: unknown preset of {controller.file} "
+                              f"(known: {', '.join(known)})")
+
+
+def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **overrides: object
+                          ) -> CompanionConfig:
+    """Read and validate the service config; ``overrides`` replace fields (command-line options)
+    and are validated like the file's values: a bad one is one ConfigError line naming it."""
+    root = read_yaml(path)
+    root.only(["vehicle", "link", "telemetry", "loop", "output", "engage", "limits", "mission",
+               "controller"])
+    sections = {"": root}
+    for name in ("link", "telemetry", "loop", "output", "engage", "limits", "mission", "controller"):
+        sections[name] = root.section(name, {})
+    allowed = {"link": ["connect", "source_system", "source_component", "target_system",
+                        "target_component", "signing_key", "heartbeat_timeout", "reconnect_period"],
+               "telemetry": ["attitude_hz", "position_hz", "servo_hz", "stale_after"],
+               "loop": ["rate_hz"], "output": ["mode", "neutral_ticks", "param_timeout", "release_mode"],
+               "engage": ["mode"], "limits": ["max_depth", "min_depth", "max_radius", "max_tilt",
+                                              "margin", "wrench_fraction"],
+               "mission": ["trajectory", "placement", "duration", "fit", "waypoints", "approach"],
+               "controller": ["file", "preset", "l1", "max_failed_solves"]}
+    for name, keys in allowed.items():
+        sections[name].only(keys)
+    mis = sections["mission"]
+    cfg: dict[str, object] = {name: read(sections[sec], key)  # type: ignore[operator]
+                              for name, (sec, key, read) in _FIELDS.items()}
+    if cfg["trajectory"] == "waypoints":
         parse_waypoints(mis)      # validate now, not at engage time
-    cfg = dict(
-        file=root.file, vehicle=root.string("vehicle", "vehicle/bluerov2_heavy.yaml"), connect=connect,
-        source_system=link.integer("source_system", 1, 255, 255),
-        source_component=link.integer("source_component", 0, 255, 191),
-        target_system=link.integer("target_system", 1, 255, 1),
-        target_component=link.integer("target_component", 0, 255, 1),
-        heartbeat_timeout=link.number("heartbeat_timeout", 0.5, 10.0, 3.5),
-        reconnect_period=link.number("reconnect_period", 0.1, 60.0, 2.0),
-        attitude_hz=tel.number("attitude_hz", 1.0, 100.0, 50.0),
-        position_hz=tel.number("position_hz", 1.0, 100.0, 50.0),
-        servo_hz=tel.number("servo_hz", 0.0, 50.0, 10.0),
-        stale_after=tel.number("stale_after", 0.02, 2.0, 0.3),
-        rate_hz=loop.number("rate_hz", 1.0, 200.0, 20.0),
-        output=out.choice("mode", ["passthrough", "mixer"], "passthrough"),
-        neutral_ticks=out.integer("neutral_ticks", 1, 100, 3),
-        param_timeout=out.number("param_timeout", 0.2, 30.0, 2.0),
-        release_mode=ARDUSUB_MODES[out.choice("release_mode", sorted(ARDUSUB_MODES), "MANUAL")],
-        engage_mode=ARDUSUB_MODES[mode_name],
-        max_depth=lim.number("max_depth", 0.0, 300.0, 100.0),
-        min_depth=lim.number("min_depth", -10.0, 300.0, -0.5),
-        max_radius=lim.number("max_radius", 0.1, 10000.0, 200.0),
-        max_tilt=lim.number("max_tilt", 0.05, 1.5, 1.0),
-        trajectory=traj, placement=mis.choice("placement", ["relative", "absolute"], "relative"),
-        duration=mis.number("duration", 0.0, 1e6, 100.0), mission=mis,
-        controller_file=ctl.string("file", "controller.yaml"),
-        controller_preset=ctl.string("preset", "tracking"), use_l1=ctl.boolean("l1", True),
-        max_failed_solves=ctl.integer("max_failed_solves", 0, 20, 3),
-        signing_key=(None if link.data.get("signing_key") is None
-                     else link.string("signing_key")),
-    )
-    for key, value in overrides.items():
+    _check_preset(cfg, sections["controller"], "preset")
+    for name, value in overrides.items():
         if value is None:
             continue
-        if key not in cfg:
-            raise ConfigError(f"{root.file}: unknown override {key}")
-        cfg[key] = value
+        if name not in _FIELDS:
+            raise ConfigError(f"{OVERRIDE}: unknown field {name} (known: {', '.join(_FIELDS)})")
+        sec, key, read = _FIELDS[name]
+        one = Section({key: value}, OVERRIDE, sec)
+        cfg[name] = read(one, key)  # type: ignore[operator]
+        if name == "trajectory" and cfg[name] == "waypoints":
+            parse_waypoints(mis)
+        if name in ("controller_preset", "controller_file"):
+            _check_preset(cfg, Section({"preset": cfg["controller_preset"]}, OVERRIDE, "controller"),
+                          "preset")
+    lim = sections["limits"]
     if cfg["min_depth"] >= cfg["max_depth"]:
         raise lim.fail("min_depth", f"= {cfg['min_depth']}: must be below limits.max_depth")
     vehicle_path = resolve(str(cfg["vehicle"]))
     if not vehicle_path.exists():
         raise root.fail("vehicle", f"= {cfg['vehicle']!r}: file not found")
     cfg["vehicle"] = str(vehicle_path)
-    return CompanionConfig(**cfg)  # type: ignore[arg-type]
+    return CompanionConfig(file=root.file, mission=mis, **cfg)  # type: ignore[arg-type]
 
 
-def build_reference(cfg: CompanionConfig, origin: np.ndarray) -> Reference:
-    """The mission reference, placed at ``origin`` (the engage position) when relative."""
+def approach_limits(cfg: CompanionConfig) -> tuple[float, float]:
+    """(speed m/s, yaw rate rad/s) of an absolute mission's approach (``mission.approach``)."""
+    sec = cfg.mission.section("approach", {})
+    sec.only(["speed", "yaw_rate"])
+    return sec.number("speed", 0.01, 2.0, 0.25), sec.number("yaw_rate", 0.01, 2.0, 0.3)
+
+
+def build_reference(cfg: CompanionConfig, origin: np.ndarray, yaw: float = 0.0) -> Reference:
+    """The mission reference for an engage pose: position ``origin``, heading ``yaw`` (rad).
+
+    relative: the trajectory (or waypoint list, or hold) in the frame of the engage pose:
+    rotated about the vertical by ``yaw`` around its t = 0 point, moved there, its yaw
+    reference ``yaw`` + its own (:meth:`Trajectory.placed`). absolute: as written, preceded by
+    a straight approach from the engage pose to its start (:class:`Approach`,
+    ``mission.approach`` speed and yaw rate). Both then hold the last point after the end.
+    """
     o = np.asarray(origin, dtype=float)
+    ref: Reference
     if cfg.trajectory == "waypoints":
         wp = parse_waypoints(cfg.mission)
-        return wp.placed(o) if cfg.placement == "relative" else wp
-    traj = load_trajectory(cfg.trajectory)
-    if cfg.placement == "relative":
-        traj = traj.placed(o)
-    return HoldAfter(traj, cfg.duration)
+        ref = wp.placed(o, yaw) if cfg.placement == "relative" else wp
+    else:
+        traj = load_trajectory(cfg.trajectory)
+        if cfg.placement == "relative":
+            traj = traj.placed(o, yaw)
+        ref = HoldAfter(traj, cfg.duration)
+    # absolute: approach the start; relative: only if the trajectory's own yaw starts elsewhere
+    speed, yaw_rate = approach_limits(cfg)
+    app = Approach.from_pose(ref, o, float(yaw), speed, yaw_rate)
+    return app if app.t_approach > 1e-9 else ref

@@ -12,8 +12,8 @@ Modes::
 - ACTIVE: the controller's PWM is sent.
 - RELEASING: neutral is sent and the SERVO functions are restored; then STANDBY, or FAILSAFE when
   the release was caused by a fault.
-- FAILSAFE: neutral; cleared to STANDBY once the operator withdraws the engage request (mode
-  change or disarm), so that control never resumes by itself.
+- FAILSAFE: neutral; latched until the pilot acts (a disarm, or a mode change the companion did
+  not cause itself), then STANDBY, so that control never resumes by itself.
 
 Every transition is logged with its reason. Anything but ACTIVE means neutral PWM.
 """
@@ -53,9 +53,12 @@ class Inputs:
     telemetry_fresh: bool = False
     position_available: bool = False
     controller_ok: bool = True       # last solve converged and everything finite
+    controller_ready: bool = True    # the controller is built (compiled or loaded)
     limits_ok: bool = True           # depth / area / tilt
     limit_reason: str = ""
     stop_requested: bool = False
+    vehicle_mode: int | None = None  # ArduSub's custom_mode from the heartbeat
+    companion_mode: int | None = None  # the mode the companion itself asked for at a release
     release_done: bool = False       # neutral sent and SERVO functions restored
     release_abandoned: bool = False  # the link is closed or the restore timed out: give up here
 
@@ -68,6 +71,8 @@ class Supervisor:
     release_cause: str = ""
     _request_seen_idle: bool = False   # an engage request must rise while we are in STANDBY
     _refused: str = ""
+    _failsafe_mode: int | None = None  # the vehicle's mode when FAILSAFE latched
+    _own_mode_seen: bool = False       # ... or since then the mode the companion asked for
 
     @property
     def may_thrust(self) -> bool:
@@ -77,7 +82,7 @@ class Supervisor:
     def _go(self, mode: Mode, reason: str) -> None:
         if mode is self.mode:
             return
-        log.info("supervisor: %s -> %s (%s)", self.mode.value, mode.value, reason)
+        log.info("%s -> %s (%s)", self.mode.value, mode.value, reason)
         self.transitions.append((self.mode, mode, reason))
         self.mode, self.reason = mode, reason
 
@@ -121,6 +126,8 @@ class Supervisor:
                 if self.release_cause in OPERATOR_CAUSES:
                     self._go(Mode.STANDBY, f"released ({self.release_cause})")
                 else:
+                    self._failsafe_mode = i.vehicle_mode
+                    self._own_mode_seen = i.vehicle_mode == i.companion_mode
                     self._go(Mode.FAILSAFE, f"released after fault: {self.release_cause}")
                 self._request_seen_idle = False
             elif i.release_abandoned:
@@ -139,10 +146,24 @@ class Supervisor:
                 self._go(Mode.STANDBY, "preflight passed")
             return self.mode
         if m is Mode.FAILSAFE:
-            if not i.engage_requested or not i.armed:
-                # a disarm clears the failsafe, but only leaving the engage mode re-arms the edge
-                self._request_seen_idle = not i.engage_requested
-                self._go(Mode.STANDBY, "operator cleared the failsafe")
+            # Latched until the pilot does something the companion did not cause: a disarm, or
+            # a mode other than the one the vehicle was in when the failsafe latched and other
+            # than the one the companion asked for itself (its own switch to MANUAL is not the
+            # pilot). Selecting the engage mode clears it but does not engage: that needs a
+            # fresh selection from STANDBY.
+            vm = i.vehicle_mode
+            if vm is not None and vm != self._failsafe_mode and vm == i.companion_mode \
+                    and not self._own_mode_seen:
+                self._failsafe_mode, self._own_mode_seen = vm, True   # the companion's switch landing
+            if not i.armed:
+                self._go(Mode.STANDBY, "failsafe cleared: vehicle disarmed")
+            elif vm is not None and vm != self._failsafe_mode:
+                from companion.settings import mode_name
+
+                self._go(Mode.STANDBY, f"failsafe cleared: the pilot selected {mode_name(vm)}")
+            else:
+                return self.mode
+            self._request_seen_idle = not i.engage_requested
             return self.mode
         # STANDBY: engage only on the pilot *selecting* the engage mode while armed: the mode must
         # have been absent at some tick in STANDBY. Arming while already in it is not an engage.
@@ -156,6 +177,8 @@ class Supervisor:
             return self.mode
         if i.stop_requested:
             return self.mode
+        if not i.controller_ready:
+            return self._refuse("the controller is still being built (compiling); engaging when it is ready")
         if not i.telemetry_fresh:
             return self._refuse("telemetry is stale")
         if not i.position_available:

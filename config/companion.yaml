@@ -1,5 +1,5 @@
 # rov-companion service configuration. On the vehicle this file lives in /etc/rov-companion/.
-# Facts cited from shared/notes/ardusub-facts.md (section numbers in brackets).
+# Facts cited from docs/ardusub.md (section numbers in brackets).
 vehicle: vehicle/bluerov2_heavy.yaml     # model + thrusters, relative to the config folder
 link:
   connect: tcp:127.0.0.1:5777   # BlueOS mavlink-router internal TCP server [7]; rov-sitl: tcp:127.0.0.1:5760
@@ -17,7 +17,7 @@ telemetry:
   servo_hz: 10                  # SERVO_OUTPUT_RAW, to watch the outputs
   stale_after: 0.3              # s: a source older than this releases control
 loop:
-  rate_hz: 20                   # control rate (issue 6 default; rov-bench loop justifies more)
+  rate_hz: 20                   # control rate (the default; rov-bench loop justifies more)
 output:
   mode: passthrough             # passthrough (SERVO1..8 -> RCIN9..16, channels 9-16) or mixer (channels 1-6)
   neutral_ticks: 3              # neutral frames sent before the SERVO functions are restored
@@ -31,14 +31,27 @@ limits:
   min_depth: -0.5               # m: release if the vehicle is more than 0.5 m above the surface datum
   max_radius: 200.0             # m horizontal distance from the engage point
   max_tilt: 1.0                 # rad roll or pitch
+  margin: 0.5                   # m: before engage the whole mission must stay this far inside the depth
+                                # limits (surface or min_depth, max_depth) and max_radius (companion/mission_check.py)
+  wrench_fraction: 0.8          # of each axis' thruster wrench the mission's feed-forward (inverse dynamics
+                                # along the reference, no current) may need; the rest is left to the feedback
 mission:
   trajectory: sine              # sine | helix | hold | waypoints (config/scenarios/trajectories.yaml)
-  placement: relative           # relative: the trajectory's t=0 point is the pose at engage; absolute
+  placement: relative           # relative: the trajectory's t=0 point and heading are the pose at engage
+                                # (rotated by the engage yaw); absolute: as written, after an approach
   duration: 100.0               # s of trajectory, then hold its last point
+  fit: refuse                   # a mission leaving the depth envelope (limits + margin) at engage: refuse
+                                # (one line saying what to change) | shift (relative missions: moved down or
+                                # up just enough, reached by an approach at approach.speed; logged)
   waypoints:                    # used when trajectory = waypoints (relative to the engage pose if relative)
     - {p: [0.0, 0.0, 0.0]}
     - {p: [2.0, 0.0, 0.0], speed: 0.3}
     - {p: [2.0, 2.0, 1.0], speed: 0.3}
+  approach:                     # absolute placement: first a straight line from the engage pose to the
+                                # trajectory's start (min-jerk: starts and ends at rest), then the trajectory
+    speed: 0.25                 # m/s, peak speed along the line
+    yaw_rate: 0.3               # rad/s, peak yaw rate turning (the short way) to the trajectory's heading;
+                                # below controller.yaml yaw.rate_max so that the limiter does not cut it
 controller:
   file: controller.yaml         # NMPC + L1 presets
   preset: realtime              # NMPC by real-time iteration (HPIPM, compiled); "tracking" = full IPOPT solve

@@ -25,6 +25,12 @@
 #              under ~/.cache/rov-companion): sqp_iterations QPs per tick (1 = RTI), up to
 #              max_iter QPs on a cold start, max_cpu_time budget; no delta_tau.
 # l1.A_s       diagonal of the Hurwitz predictor matrix; l1.omega_co: low-pass bandwidth, rad/s.
+# yaw.rate_max the yaw reference seen by the NMPC leaves the current heading at most this fast,
+#              rad/s (companion/control.py: govern_yaw); 0 = off. Without it a large yaw error
+#              makes the plan spin at several rad/s, where the quadratic yaw damping (Nrr)
+#              makes the RK4 step at dt = 0.05 s unstable and the RTI QP fails.
+# yaw.hysteresis  rad beyond pi of yaw error before the measured heading is re-expressed on
+#              the other branch (companion/control.py: continuous_heading).
 
 paper:
   # The published setting: N = 5, Q1 = Q2 = 20 I (eqs. 37-38), |tau| <= 50.
@@ -36,7 +42,7 @@ paper:
   # failed solve at 0.5 s. The paper's figures show close tracking, so its period was long;
   # 0.2 s tracks closely while the solve stays well inside the interval and tau_b is re-planned
   # at 5 Hz; at 0.5 s the solve takes half the interval and the plan holds tau for 0.5 s.
-  # Q2 units: on tau / tau_max (R = 20 / 50^2 I), see paper-notes: on raw newtons the vehicle
+  # Q2 units: on tau / tau_max (R = 20 / 50^2 I), see docs/paper-notes.md: on raw newtons the vehicle
   # barely moves.
   control_dt: 0.005
   nmpc:
@@ -61,6 +67,10 @@ paper:
   l1:
     A_s: [-5, -5, -5, -10, -10, -10]
     omega_co: [2, 2, 2, 2, 2, 2]
+  yaw:
+    rate_max: 0.5          # rad/s (29 deg/s): 180 deg in about 6.5 s; the vehicle's own top
+                           # rate is ~4 rad/s (N 31 N m against Nrr), RK4 fails from ~5 rad/s
+    hysteresis: 0.5        # rad
 
 tracking: &tracking
   # Beyond the paper: the input cost on tau - tau_ff (tau_ff = inverse dynamics of the
@@ -88,9 +98,12 @@ tracking: &tracking
   l1:
     A_s: [-5, -5, -5, -10, -10, -10]
     omega_co: [2, 2, 2, 2, 2, 2]
+  yaw:                     # (inherited by realtime)
+    rate_max: 0.5          # rad/s, as paper
+    hysteresis: 0.5        # rad
 
 realtime:
-  # The companion's fast path (issue 7): the tracking OCP solved by real-time iteration, one
+  # The companion's fast path: the tracking OCP solved by real-time iteration, one
   # QP per NMPC interval after a converged cold start. Same N, dt, weights and limits.
   <<: *tracking
   nmpc:

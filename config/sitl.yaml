@@ -1,4 +1,4 @@
-# rov-sitl: the emulated BlueROV2 Heavy. Facts from shared/notes/ardusub-facts.md are cited as
+# rov-sitl: the emulated BlueROV2 Heavy. Facts from docs/ardusub.md are cited as
 # [section]. Parameter defaults (stream rates, failsafes, SERVOn_FUNCTION) live in
 # config/params/ardusub-<version>.yaml, not here.
 vehicle: vehicle/bluerov2_heavy.yaml   # hydrodynamics (companion.model) and thrusters (companion.thrusters)
@@ -16,7 +16,10 @@ environment:
   density_sea: 1025.0        # kg/m^3, typical sea water
   gravity: 9.80665           # m/s^2 (standard gravity, as ArduPilot's GRAVITY_MSS)
   atmosphere_pa: 101325.0    # Pa at the surface
-  surface_z: 0.0             # NED z of the water surface (m): depth = z - surface_z
+  surface_z: 0.0             # NED z of the water surface (m): depth = z - surface_z; above it the
+                             # hull has no buoyancy, thrusters out of the water give nothing, and
+                             # the depth sensor reads the surface
+  hull_height_m: 0.254       # BlueROV2 Heavy frame height: buoyancy fades in over it at the surface
   water_temperature_c: 15.0  # SCALED_PRESSURE2.temperature
 origin:                      # GLOBAL_POSITION_INT origin (ArduPilot SITL's default home, CMAC)
   lat_deg: -35.363261
@@ -30,10 +33,15 @@ rc_input:
   # hold: it keeps its last value (ArduPilot with no RC receiver at all; unverified on hardware [4]).
   after_override: radio
 failsafe:
+  # The pilot-input failsafe (FS_PILOT_INPUT / FS_PILOT_TIMEOUT): ArduSub refreshes its timer on
+  # MANUAL_CONTROL and on RC_CHANNELS_OVERRIDE from the GCS sysid (GCS_MAVLINK_Sub::handle_message)
+  # and checks it at 50 Hz, armed or not (Sub::failsafe_pilot_input_check) [7].
   pilot_input: vehicle       # vehicle: FS_PILOT_INPUT acts as on a vehicle; sitl: compiled out as in ArduSub SITL builds
 sensors:
   latency_s: 0.0             # telemetry reports the state this long ago (s); 0 = off (paper preset)
-  local_position_delay_s: 0.0  # LOCAL_POSITION_NED starts this long after boot (ArduSub SITL: ~19 s, EKF origin [8])
+  ekf_origin_delay_s: 0.0    # s after boot until the EKF has an origin: before it no LOCAL_POSITION_NED,
+                             # no home, GUIDED/POSHOLD/AUTO/CIRCLE refused (real ArduSub SITL: ~40 s [6]);
+                             # 0 for rov-demo and the real-time tests, 40 in the lockstep tests that need it
   noise:                     # standard deviations of white noise on telemetry; 0 = off (paper preset)
     attitude_rad: 0.0
     rate_rad_s: 0.0

@@ -2,7 +2,7 @@
 
 A state machine with no sockets and no MAVLink encoding: the emulator feeds it decoded inputs
 with the simulated time ``now`` (s) and asks it each physics step for the 16 servo outputs (us).
-Behaviour follows ArduSub as documented in shared/notes/ardusub-facts.md ([n] = section) and as
+Behaviour follows ArduSub as documented in docs/ardusub.md ([n] = section) and as
 read in ArduPilot's source (``GCS_Common.cpp``, ``ArduSub/failsafe.cpp``, ``joystick.cpp``,
 ``mode_manual.cpp``, ``RC_Channel.cpp``, ``SRV_Channel``):
 
@@ -24,10 +24,31 @@ read in ArduPilot's source (``GCS_Common.cpp``, ``ArduSub/failsafe.cpp``, ``joys
   controllers are not reproduced: the other modes use a small documented stand-in
   (:func:`standin_autopilot`: level attitude, heading, depth and position hold with PD gains from
   config/sitl.yaml) so that a vehicle left in them behaves plausibly, not identically.
+- Modes that need a position estimate (``Mode::requires_GPS``: GUIDED, POSHOLD, AUTO, CIRCLE)
+  are refused until the EKF has an origin (:attr:`ArduSub.position_ok`, set by the emulator):
+  STATUSTEXT "Mode change failed: GUIDED requires position" (WARNING), DO_SET_MODE answered
+  FAILED, SET_MODE ignored (``Sub::set_mode``; observed on ArduSub 4.7 SITL). An unknown mode
+  number gives "No such mode N".
 - Failsafes: pilot input (FS_PILOT_INPUT / FS_PILOT_TIMEOUT: neutral controls, "Lost manual
   control", disarm if 2) and GCS (FS_GCS_ENABLE / FS_GCS_TIMEOUT, only once a GCS was seen:
-  warn, disarm, depth hold or surface), as ``ArduSub/failsafe.cpp``. ArduSub SITL builds compile
-  the pilot-input check out; rov-sitl runs it as on a vehicle unless told otherwise.
+  warn, disarm, depth hold or surface), as ``ArduSub/failsafe.cpp``.
+
+  What keeps the pilot-input failsafe away on a vehicle: ``Sub::failsafe.last_pilot_input_ms``,
+  which ``GCS_MAVLINK_Sub::handle_message`` (``ArduSub/GCS_MAVLink_Sub.cpp``) refreshes on
+  MANUAL_CONTROL (only from the GCS sysid, SYSID_MYGCS / MAV_GCS_SYSID, and with ``target`` =
+  this vehicle's sysid) and on RC_CHANNELS_OVERRIDE (only from the GCS sysid; any override,
+  even one whose channels are all "ignore"), and nothing else: no HEARTBEAT, no command, no
+  RC receiver input. ``Sub::failsafe_pilot_input_check`` (``ArduSub/failsafe.cpp``, run from
+  ``Sub::fifty_hz_loop`` at 50 Hz, armed or not) fires once ``FS_PILOT_TIMEOUT`` s have passed
+  since the last of them: "Lost manual control" (CRITICAL), neutral controls, and a disarm if
+  FS_PILOT_INPUT = 2; it is off for FS_PILOT_INPUT = 0. The timer starts at 0 at boot, so a
+  vehicle that never hears a pilot fires it FS_PILOT_TIMEOUT s after boot. The whole check is
+  inside ``#if CONFIG_HAL_BOARD != HAL_BOARD_SITL``: real ArduSub SITL never fires it.
+  rov-sitl runs it as on a vehicle (``failsafe.pilot_input: vehicle`` in config/sitl.yaml), at
+  50 Hz of simulated time, or never (``sitl``, as ArduSub SITL). The same two messages also
+  count as the GCS being seen for the GCS failsafe (MANUAL_CONTROL via ``sysid_mygcs_seen``,
+  the override via ``GCS_MAVLINK::handle_rc_channels_override``), as does a HEARTBEAT from the
+  GCS sysid.
 """
 
 from __future__ import annotations
@@ -47,7 +68,7 @@ __all__ = [
     "FUNC_DISABLED", "FUNC_RCPASSTHRU", "FUNC_MOTOR1", "FUNC_RCIN1",
     "MAV_RESULT", "RcInputConfig", "StandinGains", "ArduSub",
     "override_updates", "manual_control_to_rc", "joystick_gain",
-    "heartbeat_base_mode", "standin_autopilot",
+    "heartbeat_base_mode", "standin_autopilot", "POSITION_MODES", "sys_status_flags",
 ]
 
 log = logging.getLogger(__name__)
@@ -59,7 +80,12 @@ MODES: dict[str, int] = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "G
 MODE_NAMES: dict[int, str] = {v: k for k, v in MODES.items()}
 #: modes that set MAV_MODE_FLAG_GUIDED_ENABLED in the heartbeat [5]
 GUIDED_MODES = frozenset({MODES["AUTO"], MODES["GUIDED"], MODES["CIRCLE"], MODES["POSHOLD"]})
-_POSITION_MODES = GUIDED_MODES
+#: modes that need a position estimate (``Mode::requires_GPS``; refused before the EKF origin)
+POSITION_MODES = frozenset({MODES["AUTO"], MODES["GUIDED"], MODES["CIRCLE"], MODES["POSHOLD"]})
+_POSITION_MODES = POSITION_MODES
+#: modes that report depth and position control in SYS_STATUS (``GCS_Sub.cpp``)
+_SYS_STATUS_CONTROL_MODES = frozenset({MODES["ALT_HOLD"], MODES["AUTO"], MODES["GUIDED"],
+                                       MODES["CIRCLE"], MODES["SURFACE"], MODES["POSHOLD"]})
 _DEPTH_MODES = frozenset({MODES["ALT_HOLD"], MODES["SURFTRAK"]}) | _POSITION_MODES
 
 N_RC = 16          #: RC input channels (ArduPilot NUM_RC_CHANNELS)
@@ -80,7 +106,18 @@ SEV_CRITICAL, SEV_WARNING, SEV_INFO = 2, 4, 6
 _FS_PILOT_DISARM = 2
 _FS_GCS_WARN, _FS_GCS_DISARM, _FS_GCS_HOLD, _FS_GCS_SURFACE = 1, 2, 3, 4
 _GCS_WARN_PERIOD = 30.0   # s between "heartbeat lost" texts (failsafe.cpp)
-_ACRO_YAW_P = 4.5         # mode_manual.cpp: yaw * ACRO_YAW_P param / ACRO_YAW_P
+_PILOT_CHECK_HZ = 50      # failsafe_pilot_input_check runs in Sub::fifty_hz_loop (ArduSub.cpp)
+# mode_manual.cpp scales yaw by the ACRO_YAW_P parameter / the ACRO_YAW_P define of config.h,
+# which is also the parameter's default (Parameters.cpp): the divisor is the profile's default.
+
+# SYS_STATUS sensor bits (MAV_SYS_STATUS_SENSOR, mavlink common.xml)
+_S_GYRO, _S_ACCEL, _S_MAG, _S_PRESSURE, _S_GPS = 0x1, 0x2, 0x4, 0x8, 0x20
+_S_RATE, _S_ATTITUDE, _S_YAW, _S_Z, _S_XY, _S_MOTORS = 0x400, 0x800, 0x1000, 0x2000, 0x4000, 0x8000
+_S_RC, _S_GEOFENCE, _S_AHRS, _S_LOGGING, _S_BATTERY, _S_PREARM = (
+    0x10000, 0x100000, 0x200000, 0x1000000, 0x2000000, 0x10000000)
+_S_PRESENT = (_S_GYRO | _S_ACCEL | _S_MAG | _S_PRESSURE | _S_GPS | _S_RATE | _S_ATTITUDE | _S_YAW
+              | _S_Z | _S_XY | _S_MOTORS | _S_RC | _S_GEOFENCE | _S_AHRS | _S_LOGGING | _S_BATTERY
+              | _S_PREARM)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -138,6 +175,31 @@ def manual_control_to_rc(x: int, y: int, z: int, r: int, gain: float, throttle_g
         _constrain_int16(y * rpy_scale + 1500, 1100, 1900),
         1500, 1500, int(lights1), int(lights2), 1100,
     ]
+
+
+def sys_status_flags(mode: int, armed: bool, position_ok: bool) -> tuple[int, int, int]:
+    """SYS_STATUS (present, enabled, health) sensor bits as ArduSub 4.7 SITL sends them.
+
+    Observed on the real binary (ArduSub 4.7 SITL, docs/ardusub.md section 8) and read in ``GCS_Sub.cpp``
+    (``update_vehicle_sensor_status_flags``): present 0x1331FC2F (gyro, accel, mag, pressure,
+    GPS = the position source, rate / attitude / yaw control, z and xy control, motor outputs,
+    RC receiver, geofence, AHRS, logging, battery, pre-arm check) whatever the state. The
+    geofence is present, not enabled, and *healthy* (a present fence that is not healthy is
+    what MAVProxy announces as "fence breach"). z and xy control are enabled and healthy only
+    in ALT_HOLD, AUTO, GUIDED, CIRCLE, SURFACE and POSHOLD; AHRS only once the EKF has an
+    origin (``position_ok``); logging is enabled while armed (healthy always).
+    """
+    enabled = _S_PRESENT & ~(_S_GEOFENCE | _S_AHRS | _S_LOGGING | _S_Z | _S_XY)
+    health = _S_PRESENT & ~(_S_AHRS | _S_Z | _S_XY)
+    if mode in _SYS_STATUS_CONTROL_MODES:
+        enabled |= _S_Z | _S_XY
+        health |= _S_Z | _S_XY
+    if position_ok:
+        enabled |= _S_AHRS
+        health |= _S_AHRS
+    if armed:
+        enabled |= _S_LOGGING
+    return _S_PRESENT, enabled, health
 
 
 def heartbeat_base_mode(mode: int, armed: bool) -> int:
@@ -297,7 +359,9 @@ class ArduSub:
         self.motor_pwm = np.full(N_MOTORS, 1500.0)
         self.fs_pilot = False
         self.fs_gcs = False
+        self.position_ok = True          # the EKF has an origin (the emulator sets it)
         self.last_pilot_input = 0.0
+        self._pilot_check_tick = -1
         self.gcs_last_seen: float | None = None
         self._last_gcs_warn = -math.inf
         self._hold: dict[str, float] = {}
@@ -364,8 +428,13 @@ class ArduSub:
         return MAV_RESULT["ACCEPTED"]
 
     def set_mode(self, mode: int, now: float, reason: str = "GCS") -> bool:
-        """Change flight mode; False for a mode number ArduSub does not have."""
+        """Change flight mode; False (with ArduSub's STATUSTEXT) for a mode number ArduSub does
+        not have, or for a mode that needs a position estimate before the EKF has an origin."""
         if mode not in MODE_NAMES:
+            self._text(SEV_WARNING, f"No such mode {mode}")
+            return False
+        if mode in POSITION_MODES and not self.position_ok:
+            self._text(SEV_WARNING, f"Mode change failed: {MODE_NAMES[mode]} requires position")
             return False
         if mode != self.mode:
             log.info("ArduSub: mode %s -> %s (%s)", self.mode_name, MODE_NAMES[mode], reason)
@@ -423,7 +492,12 @@ class ArduSub:
     def _failsafes(self, now: float) -> None:
         p = self.params
         fs_pi = int(p.get("FS_PILOT_INPUT"))
-        if not self.pilot_failsafe_enabled or fs_pi == 0:
+        tick = math.floor(now * _PILOT_CHECK_HZ + 1e-9)    # the check runs at 50 Hz
+        pilot_due = tick != self._pilot_check_tick
+        self._pilot_check_tick = tick
+        if not pilot_due:
+            pass
+        elif not self.pilot_failsafe_enabled or fs_pi == 0:
             self.fs_pilot = False
         elif now < self.last_pilot_input + p.get("FS_PILOT_TIMEOUT"):
             self.fs_pilot = False
@@ -458,7 +532,7 @@ class ArduSub:
         s = np.array([normalise_rc(self.rc.radio_in[i], int(p.get(f"RC{i + 1}_MIN")),
                                    int(p.get(f"RC{i + 1}_TRIM")), int(p.get(f"RC{i + 1}_MAX")))
                       for i in range(6)])
-        s[3] *= p.get("ACRO_YAW_P") / _ACRO_YAW_P
+        s[3] *= p.get("ACRO_YAW_P") / p.specs["ACRO_YAW_P"].default
         return s
 
     def motor_directions(self) -> list[float]:

@@ -84,8 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
-                        format="rov-sitl %(levelname)s: %(message)s")
+    from companion.console import setup_logging
+
+    setup_logging(logging.WARNING if args.quiet else logging.INFO)
     from sitl.emulator import Emulator   # heavy imports after argument parsing
     x0 = None if args.depth is None else [0.0, 0.0, args.depth] + [0.0] * 9
     try:

@@ -14,12 +14,14 @@ import logging
 import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
+from companion import cliargs
 from companion.config import ConfigError
-from sitl.process import sitl_process
+from companion.console import setup_logging
+from sitl.figures import demo_figure, error_stats, format_error_stats
+from sitl.process import free_port, sitl_process
 
 __all__ = ["main"]
 
@@ -27,47 +29,42 @@ log = logging.getLogger("rov-demo")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rov-demo", description=__doc__.splitlines()[0])
-    p.add_argument("--duration", type=float, default=60.0, help="seconds of flight (default 60)")
-    p.add_argument("--scenario", default="current", help="disturbance condition (default current)")
-    p.add_argument("--trajectory", default="sine", help="mission trajectory (default sine)")
-    p.add_argument("--preset", default=None, help="controller preset (default: config/companion.yaml)")
+    from companion.settings import PRESETS, TRAJECTORIES
+    from sitl.disturbances import CONDITIONS_FILE
+
+    conditions = cliargs.known_names(CONDITIONS_FILE, ["none", "current", "random", "waves", "model"])
+    presets = cliargs.known_names("controller.yaml", PRESETS)
+    p = cliargs.Parser(prog="rov-demo", description=cliargs.plain(__doc__.split("\n\n")[0]))
+    p.add_argument("--duration", type=cliargs.positive_float, default=60.0, metavar="S",
+                   help="seconds of flight (> 0, default 60)")
+    p.add_argument("--scenario", default="current", choices=conditions, metavar="NAME",
+                   help=cliargs.choices_help("disturbance condition", conditions, "current"))
+    p.add_argument("--trajectory", default="sine", choices=TRAJECTORIES, metavar="NAME",
+                   help=cliargs.choices_help("mission trajectory", TRAJECTORIES, "sine"))
+    p.add_argument("--preset", default=None, choices=presets, metavar="NAME",
+                   help=cliargs.choices_help("controller preset", presets)
+                   + " (default: config/companion.yaml)")
     p.add_argument("--no-l1", action="store_true", help="NMPC alone")
-    p.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for demo.rrd, demo.png, demo.json")
-    p.add_argument("--depth", type=float, default=12.0,
-                   help="start depth, m (default 12: the sine climbs 10 m above its start)")
+    p.add_argument("--out", type=cliargs.output_dir, default="out/demo", metavar="DIR",
+                   help="folder for demo.rrd, demo.png, demo.json (default out/demo)")
+    p.add_argument("--depth", type=cliargs.float_in(-1.0, 300.0, " m"), default=12.0, metavar="M",
+                   help="start depth, m, in [-1, 300] (default 12: the sine climbs 10 m above its start)")
     p.add_argument("--no-rerun", action="store_true", help="do not write the Rerun recording")
     return p
 
 
-def _plot(path: Path, t: np.ndarray, x: np.ndarray, ref: np.ndarray, err: np.ndarray, title: str) -> None:
-    import matplotlib
+def _result_name(result: int) -> str:
+    from pymavlink import mavutil
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig = plt.figure(figsize=(12, 5))
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
-    ax.plot(ref[:, 0], ref[:, 1], ref[:, 2], "r--", label="reference")
-    ax.plot(x[:, 0], x[:, 1], x[:, 2], "b", label="vehicle")
-    ax.set_xlabel("x N (m)")
-    ax.set_ylabel("y E (m)")
-    ax.set_zlabel("z D (m)")
-    ax.invert_zaxis()
-    ax.legend()
-    ax2 = fig.add_subplot(1, 2, 2)
-    ax2.plot(t, err)
-    ax2.set_xlabel("t (s)")
-    ax2.set_ylabel("position error (m)")
-    ax2.grid(True)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    entry = mavutil.mavlink.enums["MAV_RESULT"].get(int(result))
+    return entry.name if entry is not None else f"result {result}"
 
 
 def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    from companion.console import StatusLine
     from companion.loop import RateLoop
     from companion.service import Companion
     from companion.settings import load_companion_config
@@ -84,70 +81,100 @@ def run(args: argparse.Namespace) -> int:
 
     load_condition(args.scenario)      # unknown scenario: one-line error before anything starts
     telemetry = None
-    with sitl_process(scenario=args.scenario, duration=args.duration + 60,
+    port = free_port()
+    url = f"tcp:127.0.0.1:{port}"
+    cfg = load_companion_config("companion.yaml", connect=url, **overrides)
+    companion = Companion(cfg, engage_now=True)
+    # compiled (or loaded from the cache) before the vehicle exists, let alone is armed: ArduSub
+    # disarms a vehicle that hears no pilot input for FS_PILOT_TIMEOUT (3 s)
+    companion.prepare(StatusLine())
+    with sitl_process(scenario=args.scenario, duration=args.duration + 60, port=port,
                       extra=["--depth", f"{args.depth:g}"]) as (sitl, url):
-        port = int(url.rsplit(":", 1)[1])
-        print(f"rov-demo: rov-sitl on {url} (scenario {args.scenario})", flush=True)
-        cfg = load_companion_config("companion.yaml", connect=url, **overrides)
+        print(f"rov-demo: rov-sitl on {url} (scenario {args.scenario}, start depth {args.depth:g} m)",
+              flush=True)
         if not args.no_rerun:
             from companion.telemetry import RerunTelemetry
 
             telemetry = RerunTelemetry.from_spec(["save", str(args.out / "demo.rrd")])
-        companion = Companion(cfg, engage_now=True, telemetry=telemetry)
+            companion.telemetry = telemetry
         history: list[tuple[float, np.ndarray, np.ndarray]] = []
         start = time.monotonic()
         engaged_at: list[float] = []
+        status = StatusLine()
+        failure: list[str] = []
         with MavClient(port, source_system=250) as gcs:
             gcs.wait("HEARTBEAT")
-            ack = gcs.arm()
-            print(f"rov-demo: armed (ACK result {ack.result}); the companion engages now", flush=True)
-            last_line = [0.0]
+            last_line = [-1.0]
+            armed = [False]
+
+            def arm_when_ready() -> None:
+                # as a pilot would: arm once the companion has checked the vehicle (STANDBY), so
+                # that nothing waits between the arming and the first override (ArduSub disarms
+                # a vehicle that hears no pilot input for FS_PILOT_TIMEOUT)
+                if armed[0] or companion.supervisor.mode is not Mode.STANDBY:
+                    return
+                armed[0] = True
+                status.erase()
+                ack = gcs.arm()
+                if ack.result != mavutil.mavlink.MAV_RESULT_ACCEPTED:
+                    failure.append(f"the vehicle refused to arm ({_result_name(ack.result)})")
+                    return
+                print("rov-demo: the companion is ready; vehicle armed, engaging", flush=True)
 
             def tick(now: float) -> None:
                 rep = companion.tick(now)
                 if companion.blocking_work:
                     companion.blocking_work = False
                     loop.resync()
+                arm_when_ready()
                 if rep.mode is Mode.ACTIVE and rep.x_ref is not None:
                     if not engaged_at:
                         engaged_at.append(now)
                     history.append((now - engaged_at[0], rep.x.copy(), rep.x_ref.copy()))
                     if engaged_at and now - engaged_at[0] >= args.duration:
                         companion.stop_requested = True
-                if now - last_line[0] >= 0.5:
+                if now - last_line[0] >= 0.2:
                     last_line[0] = now
                     err = np.linalg.norm(rep.x[:3] - rep.x_ref[:3]) if rep.x_ref is not None else float("nan")
                     flown = now - engaged_at[0] if engaged_at else 0.0
-                    sys.stdout.write(f"\r  {rep.mode.value:9s} t={flown:5.1f}/{args.duration:.0f} s  "
-                                     f"pos={np.array2string(rep.x[:3], precision=2, floatmode='fixed')}  "
-                                     f"error={err:6.3f} m  tick={rep.tick_ms:5.1f} ms  "
-                                     f"overruns={loop.stats.overruns}   ")
-                    sys.stdout.flush()
+                    status.show(f"  {rep.mode.value:9s} t {flown:5.1f}/{args.duration:.0f} s  "
+                                f"pos {np.array2string(rep.x[:3], precision=2, floatmode='fixed')}  "
+                                f"error {err:6.3f} m  tick {rep.tick_ms:5.1f} ms  "
+                                f"overruns {loop.stats.overruns}")
 
             def should_stop() -> bool:
+                if failure:
+                    return True
                 if engaged_at and companion.supervisor.mode not in (Mode.ACTIVE, Mode.RELEASING):
                     if not companion.stop_requested:
-                        log.error("rov-demo: the companion released: %s", companion.supervisor.release_cause)
+                        failure.append(f"the companion released: {companion.supervisor.release_cause}")
+                    return True
+                if not engaged_at and companion.disarm_reason is not None:
+                    failure.append(f"{companion.disarm_reason}, before the companion engaged")
                     return True
                 if time.monotonic() - start > args.duration + 60:
-                    log.error("rov-demo: time limit reached")
+                    failure.append("time limit reached")
                     return True
                 if sitl.poll() is not None:
-                    log.error("rov-demo: rov-sitl exited")
+                    failure.append("rov-sitl exited")
                     return True
                 return companion.stop_requested and companion.supervisor.mode not in (
                     Mode.ACTIVE, Mode.RELEASING)
 
             loop = RateLoop(cfg.period, tick, should_stop=should_stop)
             loop.run()
-            print(flush=True)
+            status.close()
             companion.shutdown()
-            try:
-                gcs.disarm()
-            except (AssertionError, ConnectionError):
-                log.warning("rov-demo: no disarm ACK")
+            if companion.armed:
+                try:
+                    gcs.disarm()
+                except (AssertionError, ConnectionError):
+                    log.warning("no answer to the disarm command")
+        if failure:
+            print(f"rov-demo: error: {failure[0]}", file=sys.stderr)
         if not history:
-            print("rov-demo: error: the companion never engaged", file=sys.stderr)
+            if not failure:
+                print("rov-demo: error: the companion never engaged", file=sys.stderr)
             return 1
         t = np.array([h[0] for h in history])
         x = np.array([h[1] for h in history])
@@ -158,16 +185,17 @@ def run(args: argparse.Namespace) -> int:
             "trajectory": args.trajectory, "scenario": args.scenario, "duration_s": float(t[-1]),
             "controller": f"{companion.controller_cfg.preset}{' + L1' if cfg.use_l1 else ''}",
             "rate_hz": cfg.rate_hz, "mean_error_m": float(err.mean()), "max_error_m": float(err.max()),
+            **{k: v for k, v in error_stats(t, err).items() if "transient" in k},
             "final_error_m": float(err[-1]), "overruns": loop.stats.overruns, "ticks": loop.stats.ticks,
             "tick_ms_median": float(np.median(d)), "tick_ms_p99": float(np.percentile(d, 99)),
             "solver_failures": companion.counters.solver_failures,
             "releases": companion.counters.releases,
         }
         (args.out / "demo.json").write_text(json.dumps(summary, indent=2))
-        _plot(args.out / "demo.png", t, x, ref, err,
-              f"{args.trajectory} in {args.scenario}: mean error {err.mean():.3f} m ({summary['controller']})")
-        print(f"rov-demo: flew {t[-1]:.1f} s of {args.trajectory} in {args.scenario}: mean position "
-              f"error {err.mean():.3f} m, max {err.max():.3f} m, overruns {loop.stats.overruns}/"
+        demo_figure(args.out / "demo.png", t, x, ref, err,
+                    f"{args.trajectory} in {args.scenario}: mean error {err.mean():.3f} m ({summary['controller']})")
+        print(f"rov-demo: flew {t[-1]:.1f} s of {args.trajectory} in {args.scenario}: "
+              f"{format_error_stats(error_stats(t, err))}, overruns {loop.stats.overruns}/"
               f"{loop.stats.ticks}, tick median {summary['tick_ms_median']:.1f} ms p99 "
               f"{summary['tick_ms_p99']:.1f} ms, solver failures {summary['solver_failures']}")
         wrote = [str(args.out / n) for n in ("demo.json", "demo.png")]
@@ -183,7 +211,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    setup_logging(logging.WARNING)
+    logging.getLogger("companion.nmpc").setLevel(logging.INFO)     # the first run's compile
     args = build_parser().parse_args(argv)
     try:
         return run(args)

@@ -15,6 +15,15 @@ Between steps the thread serves the sockets (:class:`sitl.server.Server`). Time 
   time is reached) asks for more. Commands, parameters and overrides are answered while it
   stands still; telemetry streams only as simulated time passes.
 
+The world has a water surface (``environment.surface_z``): above it the hull loses buoyancy
+(:mod:`sitl.plant`), a thruster out of the water gives no thrust, and the depth telemetry
+(LOCAL_POSITION_NED z, GLOBAL_POSITION_INT / VFR_HUD altitude, SCALED_PRESSURE2) reads the
+surface, as a pressure sensor does. Position exists only once the EKF has an origin
+(``sensors.ekf_origin_delay_s`` after boot; real ArduSub SITL: ~40 s): before it no
+LOCAL_POSITION_NED, GLOBAL_POSITION_INT with lat = lon = alt = 0, no home (GET_HOME_POSITION
+FAILED), AHRS not healthy in SYS_STATUS, and GUIDED / POSHOLD / AUTO / CIRCLE refused. When the
+origin is set, home is set there (HOME_POSITION sent); arming moves home to the vehicle.
+
 Physical motor directions are the ``MOT_n_DIRECTION`` values at construction (the calibrated
 vehicle, or ``physical_directions``); a later PARAM_SET of MOT_n_DIRECTION changes what
 ArduSub's mixer does, not the motors.
@@ -45,10 +54,11 @@ from companion.config import ConfigError, read_yaml
 from companion.signing import SigningKey, load_key
 from companion.model import load_vehicle
 from companion.thrusters import ThrusterConfig, load_thrusters
-from sitl.ardusub import (MAV_RESULT, MODES, N_RC, ArduSub, RcInputConfig, StandinGains)
+from sitl.ardusub import (MAV_RESULT, MODES, N_RC, ArduSub, RcInputConfig, StandinGains,
+                          sys_status_flags)
 from sitl.disturbances import load_condition
 from sitl.params import ParamStore, load_profile
-from sitl.plant import Plant
+from sitl.plant import Plant, wet_thrusters
 from sitl.sensors import (Origin, depth_m, earth_velocity, heading_cdeg, lat_lon, pressure_pa,
                           wrap_pi)
 from sitl.server import (NetConfig, Peer, RealTimePacer, Server, StreamScheduler,
@@ -72,16 +82,13 @@ STREAM_GROUPS: dict[str, int] = {"RAW_SENS": 1, "EXT_STAT": 2, "RC_CHAN": 3, "RA
 MAV_CMD_LOCKSTEP_ADVANCE = 31010    #: MAV_CMD_USER_1: advance lockstep time by param1 seconds
 
 _CMD = {"ARM_DISARM": 400, "DO_SET_MODE": 176, "SET_MESSAGE_INTERVAL": 511,
+        "GET_HOME_POSITION": 410,
         "GET_MESSAGE_INTERVAL": 510, "REQUEST_MESSAGE": 512, "REQUEST_AUTOPILOT_CAPABILITIES": 520,
         "DO_SET_SERVO": 183, "PREFLIGHT_REBOOT_SHUTDOWN": 246, "DO_SEND_BANNER": 42428}
 _FORCE_MAGIC = 21196
 _MSG_ID_SET_MODE = 11
 _MSG_ID_AUTOPILOT_VERSION = 148
-# SYS_STATUS sensor bits (MAV_SYS_STATUS_SENSOR): gyro, accel, mag, abs. pressure, rate control,
-# attitude stabilisation, yaw position, z / xy control, motor outputs, AHRS, battery
-_SENSORS_PRESENT = (1 | 2 | 4 | 8 | 0x400 | 0x800 | 0x1000 | 0x2000 | 0x4000 | 0x8000
-                    | 0x200000 | 0x2000000)
-_SENSORS_CONTROL = 0x2000 | 0x4000
+_MSG_ID_HOME_POSITION = 242
 
 
 # ---------------------------------------------------------------------------------------------
@@ -101,12 +108,13 @@ class SitlConfig:
     gravity: float = 9.80665
     atmosphere_pa: float = 101325.0
     surface_z: float = 0.0
+    hull_height_m: float = 0.254
     water_temperature_c: float = 15.0
     origin: Origin = Origin(-35.363261, 149.165230, 0.0)
     rc: RcInputConfig = RcInputConfig()
     pilot_failsafe: bool = True
     latency_s: float = 0.0
-    local_position_delay_s: float = 0.0
+    ekf_origin_delay_s: float = 0.0
     noise: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
     streams: tuple[tuple[str, str], ...] = ()
     heartbeat_hz: float = 1.0
@@ -135,7 +143,7 @@ def load_sitl_config(path: str | os.PathLike[str] = "sitl.yaml") -> SitlConfig:
     nu = st.vector("nu", 6, -10.0, 10.0)
     env = root.section("environment")
     env.only(["water", "density_fresh", "density_sea", "gravity", "atmosphere_pa", "surface_z",
-              "water_temperature_c"])
+              "hull_height_m", "water_temperature_c"])
     water = env.choice("water", ["fresh", "sea"])
     density = env.number(f"density_{water}", 900.0, 1100.0)
     org = root.section("origin")
@@ -147,7 +155,7 @@ def load_sitl_config(path: str | os.PathLike[str] = "sitl.yaml") -> SitlConfig:
     fs = root.section("failsafe")
     fs.only(["pilot_input"])
     sen = root.section("sensors")
-    sen.only(["latency_s", "local_position_delay_s", "noise"])
+    sen.only(["latency_s", "ekf_origin_delay_s", "noise"])
     noise = sen.section("noise")
     noise_keys = ["attitude_rad", "rate_rad_s", "position_m", "velocity_m_s", "pressure_pa"]
     noise.only(noise_keys)
@@ -182,13 +190,14 @@ def load_sitl_config(path: str | os.PathLike[str] = "sitl.yaml") -> SitlConfig:
         density=density, gravity=env.number("gravity", 9.7, 9.9),
         atmosphere_pa=env.number("atmosphere_pa", 5e4, 1.5e5),
         surface_z=env.number("surface_z", -1e4, 1e4),
+        hull_height_m=env.number("hull_height_m", 0.0, 10.0, 0.254),
         water_temperature_c=env.number("water_temperature_c", -5.0, 50.0),
         origin=Origin(org.number("lat_deg", -89.0, 89.0), org.number("lon_deg", -180.0, 180.0),
                       org.number("alt_m", -500.0, 9000.0)),
         rc=RcInputConfig(tuple(int(v) for v in radio), after == "hold"),
         pilot_failsafe=fs.choice("pilot_input", ["vehicle", "sitl"]) == "vehicle",
         latency_s=sen.number("latency_s", 0.0, 2.0),
-        local_position_delay_s=sen.number("local_position_delay_s", 0.0, 600.0),
+        ekf_origin_delay_s=sen.number("ekf_origin_delay_s", 0.0, 600.0),
         noise=tuple(noise.number(k, 0.0, 1e4, 0.0) for k in noise_keys),  # type: ignore[arg-type]
         streams=tuple(pairs),
         heartbeat_hz=root.number("heartbeat_hz", 0.1, 50.0),
@@ -278,13 +287,20 @@ class Emulator:
         x_init = np.asarray(cfg.x0 if x0 is None else x0, dtype=float)
         if x_init.shape != (12,) or not np.all(np.isfinite(x_init)):
             raise ConfigError(f"x0 = {list(x0 or [])!r}: must be 12 finite numbers [eta, nu]")
-        self.plant = Plant(self.vehicle, condition, physics_dt=self.dt, seed=seed, x0=x_init)
+        self.plant = Plant(self.vehicle, condition, physics_dt=self.dt, seed=seed, x0=x_init,
+                           surface_z=cfg.surface_z, hull_height=cfg.hull_height_m)
+        # the EKF origin (position estimate) and home
+        self._origin_at = cfg.ekf_origin_delay_s
+        self.home: np.ndarray | None = None       # home in the local frame (NED, m)
+        self.sub.position_ok = False
         self._rng = np.random.default_rng(seed + 7919)
         self._lag_alpha = 1.0 if cfg.thruster_lag_s <= 0 else self.dt / (cfg.thruster_lag_s + self.dt)
         self.tau = np.zeros(6)
         self._tau_cmd = np.zeros(6)
         self._wrench_key: tuple[float, ...] | None = None
         self.thruster_pwm = np.full(8, 1500.0)
+        # a thruster can be out of the water only while the origin is this close to the surface
+        self._thruster_reach = float(np.max(np.linalg.norm(thr.positions, axis=1)))
         n_lat = int(round(cfg.latency_s / self.dt))
         self._history: deque[np.ndarray] = deque(maxlen=n_lat + 1)
         self._history.append(self.plant.x.copy())
@@ -320,6 +336,38 @@ class Emulator:
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
             "MISSION_REQUEST_LIST": self._on_mission_request_list, "TIMESYNC": self._on_timesync,
         }
+        self._update_origin()
+
+    # -- EKF origin and home -----------------------------------------------------------------------
+    @property
+    def origin_set(self) -> bool:
+        """The EKF has an origin: position telemetry, home and the position modes exist."""
+        return self.sub.position_ok
+
+    def _update_origin(self) -> None:
+        """Set the origin once ``sensors.ekf_origin_delay_s`` has passed since boot; home with it."""
+        if self.sub.position_ok or self.plant.t < self._origin_at:
+            return
+        self.sub.position_ok = True
+        if self._origin_at > 0:
+            self.sub.texts.append((6, "EKF3 IMU0 origin set"))
+        self._set_home()
+
+    def _set_home(self) -> None:
+        """Home = the vehicle's position now (depth clamped at the surface); HOME_POSITION to all."""
+        x = self.plant.x
+        self.home = np.array([float(x[0]), float(x[1]), max(float(x[2]), self.cfg.surface_z)])
+        self._broadcast(self._home_position())
+
+    def _home_position(self) -> Any:
+        assert self.home is not None
+        n, e, d = (float(v) for v in self.home)
+        lat, lon = lat_lon(self.cfg.origin, n, e)
+        nan = float("nan")
+        return mavlink2.MAVLink_home_position_message(
+            int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round((self.cfg.origin.alt_m - d) * 1000.0)), n, e, d, [nan] * 4, 0.0, 0.0, 0.0,
+            int(self.plant.t * 1e6))
 
     # -- stream rates ------------------------------------------------------------------------------
     def _group_interval(self, link_index: int, group: str) -> float | None:
@@ -516,6 +564,9 @@ class Emulator:
             servo = self.sub.update(now, x, depth, earth_velocity(x) if needs_v else None)
             pwm = np.array([servo[o - 1] for o in self.cfg.thruster_outputs], dtype=float)
             self.thruster_pwm = pwm
+            if x[2] < self.cfg.surface_z + self._thruster_reach:   # near the surface
+                wet = wet_thrusters(x, self.thrusters.positions, self.cfg.surface_z)
+                pwm = np.where(wet, pwm, 1500.0)    # out of the water: no thrust (1500 = 0 N)
             key = tuple(pwm)
             if key != self._wrench_key:
                 self._tau_cmd = pwm_to_wrench(pwm, self.thrusters, self.physical_directions)
@@ -523,6 +574,7 @@ class Emulator:
             self.tau = self.tau + self._lag_alpha * (self._tau_cmd - self.tau)
             self.plant.step(self.tau)
             self._history.append(self.plant.x.copy())
+            self._update_origin()
             self._stream()
             self._send_texts()
             self._send_param_queues()
@@ -585,11 +637,10 @@ class Emulator:
             rc = [int(v) for v in self.sub.rc.radio_in] + [0, 0]
             return mavlink2.MAVLink_rc_channels_message(ms, N_RC, *rc, 255)
         if name == "SYS_STATUS":
-            enabled = _SENSORS_PRESENT
-            if self.sub.mode == MODES["MANUAL"] or self.sub.mode == MODES["STABILIZE"]:
-                enabled &= ~_SENSORS_CONTROL
+            present, enabled, health = sys_status_flags(self.sub.mode, self.sub.armed,
+                                                        self.sub.position_ok)
             return mavlink2.MAVLink_sys_status_message(
-                _SENSORS_PRESENT, enabled, _SENSORS_PRESENT, int(min(self.load, 1.0) * 1000),
+                present, enabled, health, int(min(self.load, 1.0) * 1000),
                 int(self.thrusters.voltage * 1000), -1, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0)
         x = self._sensed()
         if name == "ATTITUDE":
@@ -597,18 +648,27 @@ class Emulator:
                                                      wrap_pi(x[5]), float(x[9]), float(x[10]),
                                                      float(x[11]))
         v = earth_velocity(x)
+        # the height comes from the pressure sensor: it reads the surface above it
+        z = float(x[2])
+        if z < self.cfg.surface_z:
+            z, v[2] = self.cfg.surface_z, 0.0
         if name == "LOCAL_POSITION_NED":
-            if now < self.cfg.local_position_delay_s:
-                return None
+            if not self.sub.position_ok:
+                return None           # no EKF origin yet (ArduSub SITL: ~40 s after boot)
             return mavlink2.MAVLink_local_position_ned_message(
-                ms, float(x[0]), float(x[1]), float(x[2]), float(v[0]), float(v[1]), float(v[2]))
+                ms, float(x[0]), float(x[1]), z, float(v[0]), float(v[1]), float(v[2]))
         depth = depth_m(x[2], self.cfg.surface_z)
         if name == "GLOBAL_POSITION_INT":
+            if not self.sub.position_ok:
+                # ArduSub 4.7 SITL before the origin: no location (0, 0, 0), no velocity;
+                # relative_alt from the depth sensor
+                return mavlink2.MAVLink_global_position_int_message(
+                    ms, 0, 0, 0, int(round(-z * 1000.0)), 0, 0, 0, heading_cdeg(x[5]))
             lat, lon = lat_lon(self.cfg.origin, float(x[0]), float(x[1]))
-            alt_mm = int(round((self.cfg.origin.alt_m - float(x[2])) * 1000.0))
+            alt_mm = int(round((self.cfg.origin.alt_m - z) * 1000.0))
             return mavlink2.MAVLink_global_position_int_message(
                 ms, int(round(lat * 1e7)), int(round(lon * 1e7)), alt_mm,
-                int(round(-float(x[2]) * 1000.0)), _i16(v[0] * 100), _i16(v[1] * 100),
+                int(round(-z * 1000.0)), _i16(v[0] * 100), _i16(v[1] * 100),
                 _i16(v[2] * 100), heading_cdeg(x[5]))
         if name == "SCALED_PRESSURE2":
             p = pressure_pa(depth, self.cfg.density, self.cfg.gravity, self.cfg.atmosphere_pa)
@@ -621,7 +681,7 @@ class Emulator:
             return mavlink2.MAVLink_vfr_hud_message(
                 float(math.hypot(v[0], v[1])), float(math.hypot(v[0], v[1])),
                 heading_cdeg(x[5]) // 100, self.sub.throttle_percent(),
-                self.cfg.origin.alt_m - float(x[2]), -float(v[2]))
+                self.cfg.origin.alt_m - z, -float(v[2]))
         return None
 
     def _greet(self, peer: Peer) -> None:
@@ -691,7 +751,10 @@ class Emulator:
             result = MAV_RESULT["ACCEPTED"] if ok else MAV_RESULT["FAILED"]
         else:
             result = MAV_RESULT["DENIED"]
-        self._ack(peer, msg, _MSG_ID_SET_MODE, result)   # ArduPilot acks SET_MODE with command 11
+        # The 4.5 profile acks SET_MODE with command 11 (GCS_Common.cpp of that time); ArduSub
+        # 4.7 SITL sends no COMMAND_ACK for SET_MODE at all, accepted or not (observed).
+        if self.profile.firmware < (4, 7, 0):
+            self._ack(peer, msg, _MSG_ID_SET_MODE, result)
 
     def _on_command_long(self, peer: Peer, msg: Any) -> None:
         p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
@@ -709,7 +772,11 @@ class Emulator:
         now = self.time
         if cmd == _CMD["ARM_DISARM"]:
             if p[0] == 1:
-                return self.sub.arm(now, force=int(p[1]) == _FORCE_MAGIC)
+                was_armed = self.sub.armed
+                result = self.sub.arm(now, force=int(p[1]) == _FORCE_MAGIC)
+                if self.sub.armed and not was_armed and self.sub.position_ok:
+                    self._set_home()      # ArduSub sets home at arming (HOME_POSITION observed)
+                return result
             if p[0] == 0:
                 return self.sub.disarm(now, "GCS command")
             return MAV_RESULT["UNSUPPORTED"]
@@ -730,11 +797,19 @@ class Emulator:
                 interval_us = -1 if iv is None else int(round(iv * 1e6))
             peer.send(mavlink2.MAVLink_message_interval_message(msg_id, interval_us))
             return MAV_RESULT["ACCEPTED"]
+        if cmd == _CMD["GET_HOME_POSITION"]:
+            # ArduSub 4.7 SITL: HOME_POSITION, then ACCEPTED; FAILED (nothing sent) without home
+            if self.home is None:
+                return MAV_RESULT["FAILED"]
+            peer.send(self._home_position())
+            return MAV_RESULT["ACCEPTED"]
         if cmd in (_CMD["REQUEST_MESSAGE"], _CMD["REQUEST_AUTOPILOT_CAPABILITIES"]):
             msg_id = _MSG_ID_AUTOPILOT_VERSION if cmd == _CMD["REQUEST_AUTOPILOT_CAPABILITIES"] \
                 else int(p[0])
             if msg_id == _MSG_ID_AUTOPILOT_VERSION:
                 reply = self._autopilot_version()
+            elif msg_id == _MSG_ID_HOME_POSITION:   # ACCEPTED, HOME_POSITION only once home exists
+                reply = None if self.home is None else self._home_position()
             elif msg_id in _MSG_NAMES:
                 reply = self._build(msg_id)
             else:
@@ -748,6 +823,10 @@ class Emulator:
         if cmd == _CMD["PREFLIGHT_REBOOT_SHUTDOWN"]:
             if int(p[0]) == 1:
                 self.sub.reboot(now)        # SYSID_THISMAV and the pilot gain apply at boot
+                if self.cfg.ekf_origin_delay_s > 0:   # the EKF starts again: no origin for a while
+                    self.sub.position_ok = False
+                    self.home = None
+                    self._origin_at = now + self.cfg.ekf_origin_delay_s
                 self.server.srcsys = self.sub.sysid
                 for peer_ in self.server.peers():
                     peer_.tx.srcSystem = self.sub.sysid

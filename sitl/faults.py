@@ -911,15 +911,18 @@ def proxied_flight(*, engage_now: bool = False, emulator: dict[str, Any] | None 
     """Emulator (lockstep, two loopback ports) + proxy + GCS (system 250) + companion."""
     from companion.service import Companion
     from companion.settings import load_companion_config
+    from sitl.lockstep import DEEP_START
     from sitl.testing import MavClient, running_emulator
 
     opts = dict(emulator or {})
     opts.setdefault("listen", ["tcp:127.0.0.1:0", "tcp:127.0.0.1:0"])
+    opts.setdefault("x0", DEEP_START)
     with running_emulator(lockstep=True, **opts) as emu:
         with FaultProxy(emu.ports[0], up=up, down=down, tamper_down=tamper_down,
                         tamper_up=tamper_up, max_seconds=600.0) as proxy:
             cfg = load_companion_config(config, connect=proxy.url, **overrides)
             comp = Companion(cfg, engage_now=engage_now, clock=lambda: emu.time)
+            comp.prepare()
             with MavClient(emu.ports[1], source_system=250) as gcs:
                 try:
                     yield ProxiedFlight(emu, comp, gcs, proxy)

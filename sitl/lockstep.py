@@ -19,7 +19,11 @@ from companion.settings import load_companion_config
 from sitl.emulator import Emulator
 from sitl.testing import MavClient, running_emulator
 
-__all__ = ["Flight", "flight"]
+__all__ = ["Flight", "flight", "DEEP_START"]
+
+#: where test flights start unless told otherwise: 12 m deep, so that the default mission (the
+#: sine, 10 m up and down) passes the companion's check against the water
+DEEP_START = np.array([0.0, 0.0, 12.0] + [0.0] * 9)
 
 
 @dataclass
@@ -66,12 +70,20 @@ class Flight:
 
 @contextmanager
 def flight(*, engage_now: bool = False, emulator: dict[str, Any] | None = None,
-           config: str = "companion.yaml", **overrides: Any) -> Iterator[Flight]:
-    """An emulator (lockstep, loopback, free port), a GCS client (system 250) and a companion."""
-    with running_emulator(lockstep=True, **(emulator or {})) as emu:
+           config: str = "companion.yaml", prepare: bool = True, **overrides: Any) -> Iterator[Flight]:
+    """An emulator (lockstep, loopback, free port), a GCS client (system 250) and a companion.
+
+    ``prepare``: build the controller before the link opens, as ``rov-companion run`` does
+    (False: the companion builds it beside its loop once connected).
+    """
+    opts = dict(emulator or {})
+    opts.setdefault("x0", DEEP_START)
+    with running_emulator(lockstep=True, **opts) as emu:
         url = f"tcp:127.0.0.1:{emu.ports[0]}"
         cfg = load_companion_config(config, connect=url, **overrides)
         comp = Companion(cfg, engage_now=engage_now, clock=lambda: emu.time)
+        if prepare:
+            comp.prepare()
         with MavClient(emu.ports[0], source_system=250) as gcs:
             try:
                 yield Flight(emu, comp, gcs)

@@ -1,5 +1,6 @@
 """rov-companion as an operator uses it: CLI errors, restore-vehicle, SIGTERM, no position, Rerun."""
 
+import contextlib
 import dataclasses
 import signal
 import subprocess
@@ -96,14 +97,14 @@ def test_sigterm_releases_and_restores():
 
 
 def test_no_position_source_refuses_engage(caplog):
-    cfg = dataclasses.replace(load_sitl_config(), local_position_delay_s=600.0)
-    with flight(engage_now=True, emulator=dict(config=cfg)) as f:
+    cfg = dataclasses.replace(load_sitl_config(), ekf_origin_delay_s=600.0)
+    with flight(engage_now=True, emulator=dict(config=cfg, params={"FS_PILOT_INPUT": 0})) as f:
         f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
         f.gcs.arm()
-        f.step(int(2 / f.period))
+        f.step(int(4 / f.period))
         assert f.companion.supervisor.mode is Mode.STANDBY
         assert not f.companion.estimator.has_position
-        assert "no position source" in caplog.text
+        assert "engage still waits for a position source" in caplog.text
 
 
 def test_rerun_recording_written(tmp_path):
@@ -126,3 +127,64 @@ def test_rerun_bad_spec():
 
     with pytest.raises(ConfigError, match="must be 'spawn', 'save FILE.rrd' or 'connect"):
         RerunTelemetry.from_spec(["save"])
+
+
+PASSTHROUGH_PARAMS = {f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)}
+GUIDED, MANUAL = 4, 19
+
+
+def _record_function_changes(emu):
+    """(name, vehicle mode, armed) at every SERVOn_FUNCTION write the emulator takes."""
+    seen = []
+    real_set = emu.params.set
+
+    def set_and_record(name, value, **kw):
+        if name.endswith("_FUNCTION"):
+            seen.append((name, emu.sub.mode, emu.sub.armed))
+        return real_set(name, value, **kw)
+
+    emu.params.set = set_and_record
+    return seen
+
+
+@contextlib.contextmanager
+def _armed_in_guided_after_a_crash():
+    """A vehicle whose companion died engaged: motors in passthrough, armed in GUIDED."""
+    with running_emulator(params={**PASSTHROUGH_PARAMS, "FS_PILOT_INPUT": 0}) as emu, \
+            MavClient(emu.ports[0], source_system=250) as gcs:
+        gcs.wait("HEARTBEAT")
+        assert gcs.arm().result == 0
+        gcs.set_mode(GUIDED)
+        gcs.wait("HEARTBEAT", lambda m: m.custom_mode == GUIDED, timeout=5)
+        yield emu
+
+
+def test_restore_vehicle_puts_an_armed_guided_vehicle_in_manual_first(capsys):
+    """After a kill -9 the vehicle is armed in GUIDED with the motors in passthrough. GUIDED
+    would fly them to its stale target: MANUAL is asked for and confirmed before any restore."""
+    with _armed_in_guided_after_a_crash() as emu:
+        seen = _record_function_changes(emu)
+        url = f"tcp:127.0.0.1:{emu.ports[0]}"
+        assert main(["restore-vehicle", "--connect", url, "--timeout", "10"]) == 0
+        assert [int(emu.get_param(f"SERVO{s}_FUNCTION")) for s in range(1, 9)] == MOTORS
+        assert seen and all(mode == MANUAL for _, mode, _ in seen), seen
+        assert emu.sub.armed and emu.sub.mode == MANUAL
+
+
+def test_restore_vehicle_refuses_when_the_vehicle_stays_in_guided(capsys):
+    with _armed_in_guided_after_a_crash() as emu:
+        real = emu.sub.set_mode
+        emu.sub.set_mode = lambda mode, now, reason="GCS": False if mode == MANUAL else real(mode, now, reason)
+        url = f"tcp:127.0.0.1:{emu.ports[0]}"
+        assert main(["restore-vehicle", "--connect", url, "--timeout", "4"]) == 1
+        err = capsys.readouterr().err
+        assert "armed in GUIDED and did not switch to MANUAL" in err
+        assert [int(emu.get_param(f"SERVO{s}_FUNCTION")) for s in range(1, 9)] == list(PASSTHROUGH_PARAMS.values())
+
+
+def test_restore_vehicle_disarmed_needs_no_mode_change(capsys):
+    with running_emulator(params=PASSTHROUGH_PARAMS) as emu:
+        seen = _record_function_changes(emu)
+        url = f"tcp:127.0.0.1:{emu.ports[0]}"
+        assert main(["restore-vehicle", "--connect", url, "--timeout", "10"]) == 0
+        assert seen and all(not armed for _, _, armed in seen)

@@ -1,4 +1,4 @@
-"""rov-companion against rov-sitl over loopback MAVLink, in lockstep (issue 6).
+"""rov-companion against rov-sitl over loopback MAVLink, in lockstep.
 
 The bound on tracking error comes from `rov-bench paper --preset tracking` (sine, no
 disturbance: well under 0.1 m mean once converged); here the vehicle also starts at rest on
@@ -17,7 +17,7 @@ from companion.preflight import PreflightError
 from companion.supervisor import Mode
 from sitl.lockstep import flight
 
-GUIDED, MANUAL = 4, 19
+GUIDED, MANUAL, STABILIZE = 4, 19, 0
 MOTORS = list(range(33, 41))
 PASSTHROUGH = list(range(59, 67))
 M = mavutil.mavlink
@@ -124,8 +124,12 @@ def test_controller_failures_release_within_one_period(kind):
         assert f.companion.supervisor.release_cause == "controller failure"
         assert time_to_neutral(f, start) <= 0.05 + 1e-9
         assert f.servo_functions() == MOTORS
-        # cleared only by the operator, then a fresh engage works again
-        f.gcs.set_mode(MANUAL)
+        # latched: the companion's own switch to MANUAL is not the pilot clearing it
+        assert f.emu.snapshot().mode == MANUAL
+        f.step(int(2.0 / f.period))
+        assert f.companion.supervisor.mode is Mode.FAILSAFE
+        # cleared only by the pilot (another mode), then a fresh engage works again
+        f.gcs.set_mode(STABILIZE)
         f.run_until(lambda r: r.mode is Mode.STANDBY, 2.0)
 
 
@@ -160,8 +164,11 @@ def test_single_failed_solve_is_bridged_by_the_previous_plan():
 
 
 def test_depth_limit_releases():
-    with flight(max_depth=1.5) as f:
+    """A mission that fits (a hold at 12 m, max_depth 12.6 m), then the vehicle is pushed below
+    the limit (as a strong downdraft would): release to neutral."""
+    with flight(max_depth=12.6, trajectory="hold") as f:
         engage(f)
+        f.emu.plant.x[2] += 1.0
         f.run_until(lambda r: r.mode is not Mode.ACTIVE, 5.0)
         assert f.companion.supervisor.release_cause.startswith("limit: depth")
         start = len(f.thruster_pwm) - 1
@@ -198,7 +205,7 @@ def test_exception_inside_the_tick_holds_neutral():
 
 def test_engage_far_from_the_local_origin():
     """The radius limit is measured from the engage point from the first ACTIVE tick."""
-    with flight(emulator=dict(x0=[250.0, 0.0, 5.0] + [0.0] * 9)) as f:
+    with flight(emulator=dict(x0=[250.0, 0.0, 12.0] + [0.0] * 9)) as f:
         engage(f)
         f.step(20)
         assert f.companion.supervisor.mode is Mode.ACTIVE
@@ -324,7 +331,9 @@ def test_lost_rate_request_is_asked_again(caplog):
         f.step(10)
         assert f.companion.supervisor.mode is Mode.STANDBY        # slow telemetry: no engage
         f.run_until(lambda r: r.mode is Mode.ACTIVE, 4.0)
-        assert "requesting again" in caplog.text
+        said = [r for r in caplog.records if "below the requested rates" in r.getMessage()]
+        assert len(said) == 1 and said[0].levelno == logging.WARNING      # once, at WARNING
+        assert "requesting them again" in said[0].getMessage()
         assert f.companion.estimator.att.rate(f.emu.time) >= 40
 
 

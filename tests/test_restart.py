@@ -1,4 +1,4 @@
-"""The companion survives the emulator restarting (issue 8), in lockstep.
+"""The companion survives the emulator restarting, in lockstep.
 
 The vehicle (rov-sitl, parameters kept in a file like ArduSub's EEPROM) goes away while the
 companion is ACTIVE with the SERVO functions in passthrough and comes back on the same port. The
@@ -44,6 +44,7 @@ class Bench:
         self.boot()
         cfg = load_companion_config("companion.yaml", connect=f"tcp:127.0.0.1:{self.ports[0]}")
         self.companion = Companion(cfg, clock=self.now)
+        self.companion.prepare()
         self.reports = []
         self.thrusters = []
 
@@ -138,11 +139,12 @@ def test_emulator_restart_reconnect_preflight_no_resume_then_fresh_engage(bench)
     assert b.functions() == MOTORS                           # preflight restored them
     preflights = [t for t in b.companion.supervisor.transitions if t[1] is Mode.PREFLIGHT]
     assert len(preflights) == 2
-    b.step(int(3.0 / b.companion.cfg.period))                # armed, GUIDED, fresh telemetry
+    b.step(int(3.0 / b.companion.cfg.period))                # armed, fresh telemetry
     assert all(r.mode is not Mode.ACTIVE for r in b.reports[start:])
     assert all(r.pwm is None or np.all(r.pwm == 1500) for r in b.reports[start:])
     assert all(p is None or set(p.tolist()) <= {0.0, 1500.0} for p in b.thrusters[rec_start:])
-    assert b.emu.snapshot().armed and b.emu.snapshot().mode == GUIDED
+    # preflight's repair put the vehicle in MANUAL before it gave ArduSub the motors back
+    assert b.emu.snapshot().armed and b.emu.snapshot().mode == MANUAL
     # a fresh engage (the pilot leaves and re-selects the engage mode) works
     b.gcs.set_mode(MANUAL)
     b.step(25)

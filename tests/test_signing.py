@@ -1,4 +1,4 @@
-"""Security (issue 8): MAVLink 2 signing on both sides, the key file, and who may command whom.
+"""Security (docs/ardusub.md section 10): MAVLink 2 signing on both sides, the key file, and who may command whom.
 
 With signing on, unsigned and wrongly signed frames are refused and counted by the emulator
 (commands, overrides) and by the companion (telemetry); a tampering or replaying man in the
@@ -82,7 +82,7 @@ def test_cli_bad_key_file_exits_2_without_the_key(tmp_path, capsys):
     p = tmp_path / "k"
     write_key_file(p)
     os.chmod(p, 0o644)
-    assert main(["run", "--connect", "tcp:127.0.0.1:9", "--signing-key", str(p), "--duration", "0"]) == 2
+    assert main(["run", "--connect", "tcp:127.0.0.1:9", "--signing-key", str(p), "--duration", "1"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "mode 0644" in err and p.read_text().strip() not in err
 

@@ -1,6 +1,6 @@
 """``rov-sitl`` as a process: real-time message rates, lockstep over MAVLink, errors, shutdown.
 
-The rate check is the one timing check the issue asks for (SET_MESSAGE_INTERVAL rates met within
+The rate check is the one timing check of the suite (SET_MESSAGE_INTERVAL rates met within
 10 % in real time). It counts messages over 3 s windows of wall clock; on a loaded 2-core machine
 one window may be disturbed, so up to three windows are measured and the best is kept.
 """
@@ -114,10 +114,10 @@ def test_lockstep_process_moves_only_when_asked():
 
 
 @pytest.mark.parametrize("args, words", [
-    (["--scenario", "nosuch"], ["conditions.yaml", "unknown condition 'nosuch'"]),
+    (["--scenario", "nosuch"], ["--scenario", "invalid choice: 'nosuch'"]),
     (["--listen", "serial:/dev/ttyX"], ["--listen 'serial:/dev/ttyX'", "tcp:HOST:PORT"]),
     (["--gcs", "tcp:127.0.0.1:14550"], ["--gcs", "udp:HOST:PORT"]),
-    (["--speed", "0"], ["--speed 0.0", "[0.01, 1000]"]),
+    (["--speed", "0"], ["--speed", "[0.01, 1000]"]),
     (["--param", "NO_SUCH=1"], ["NO_SUCH", "unknown"]),
 ])
 def test_bad_arguments_end_with_one_line(args, words):

@@ -91,17 +91,40 @@ def test_heartbeat_loss_goes_to_wait_link_and_needs_fresh_engage():
     assert s.mode is Mode.STANDBY       # still in GUIDED and armed: not a fresh engage
 
 
-def test_failsafe_cleared_by_operator():
-    s = Supervisor()
+GUIDED, MANUAL, STABILIZE = 4, 19, 0
+
+
+def to_failsafe(s: Supervisor) -> None:
     engage(s)
-    s.update(healthy(controller_ok=False))
-    s.update(healthy(release_done=True))
+    s.update(healthy(controller_ok=False, vehicle_mode=GUIDED))
+    s.update(healthy(release_done=True, vehicle_mode=GUIDED, companion_mode=MANUAL))
     assert s.mode is Mode.FAILSAFE
-    s.update(healthy())
-    assert s.mode is Mode.FAILSAFE
-    s.update(healthy(engage_requested=False))
+
+
+def test_failsafe_is_not_cleared_by_the_companions_own_switch_to_manual():
+    """The companion itself puts the vehicle in MANUAL after a fault: that is not the pilot."""
+    s = Supervisor()
+    to_failsafe(s)
+    for _ in range(100):
+        s.update(healthy(engage_requested=False, vehicle_mode=MANUAL, companion_mode=MANUAL))
+        assert s.mode is Mode.FAILSAFE
+    s.update(healthy(engage_requested=False, vehicle_mode=STABILIZE, companion_mode=MANUAL))
+    assert s.mode is Mode.STANDBY                  # the pilot chose a mode: cleared
+    s.update(healthy(vehicle_mode=GUIDED))         # and then selects GUIDED: a fresh engage
+    assert s.mode is Mode.ACTIVE
+
+
+def test_failsafe_cleared_by_selecting_guided_does_not_engage():
+    s = Supervisor()
+    to_failsafe(s)
+    s.update(healthy(engage_requested=False, vehicle_mode=MANUAL, companion_mode=MANUAL))
+    s.update(healthy(vehicle_mode=GUIDED, companion_mode=MANUAL))
     assert s.mode is Mode.STANDBY
-    s.update(healthy())
+    for _ in range(5):
+        s.update(healthy(vehicle_mode=GUIDED))
+        assert s.mode is Mode.STANDBY              # still GUIDED since the failsafe: no engage
+    s.update(healthy(engage_requested=False, vehicle_mode=MANUAL))
+    s.update(healthy(vehicle_mode=GUIDED))
     assert s.mode is Mode.ACTIVE
 
 
@@ -129,10 +152,12 @@ def test_arming_while_already_in_the_engage_mode_is_not_an_engage():
 def test_failsafe_cleared_by_disarm_needs_a_new_selection():
     s = Supervisor()
     engage(s)
-    s.update(healthy(telemetry_fresh=False))
-    s.update(healthy(release_done=True))
+    s.update(healthy(telemetry_fresh=False, vehicle_mode=GUIDED))
+    s.update(healthy(release_done=True, vehicle_mode=GUIDED))
     assert s.mode is Mode.FAILSAFE
-    s.update(healthy(armed=False))          # e.g. ArduSub's failsafe disarms, still in GUIDED
+    s.update(healthy(vehicle_mode=GUIDED))
+    assert s.mode is Mode.FAILSAFE
+    s.update(healthy(armed=False, vehicle_mode=GUIDED))   # e.g. ArduSub's failsafe disarms
     assert s.mode is Mode.STANDBY
     s.update(healthy())                     # re-armed in GUIDED: not an engage
     assert s.mode is Mode.STANDBY

@@ -1,4 +1,4 @@
-"""The systemd unit verifies and is hardened (issue 6; score reported by issue 8)."""
+"""The systemd unit verifies and is hardened (its `systemd-analyze security` score is in the README)."""
 
 import re
 import shutil
@@ -43,3 +43,113 @@ def test_systemd_analyze_security_score(tmp_path):
     m = re.search(r"Overall exposure level for \S+: ([0-9.]+)", res.stdout + res.stderr)
     assert m, res.stdout[-500:]
     assert float(m.group(1)) <= 2.0
+
+
+def _notify_socket(tmp_path: Path):
+    import socket
+
+    path = tmp_path / "notify.sock"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(path))
+    sock.settimeout(0.5)
+    return sock, path
+
+
+def _collect(sock, proc, timeout: float) -> list[tuple[float, str]]:
+    """Every sd_notify datagram, with its arrival time, until the process ends."""
+    import time
+
+    got: list[tuple[float, str]] = []
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            got.append((time.monotonic(), sock.recv(4096).decode()))
+        except OSError:      # timeout: is it still running?
+            if proc.poll() is not None:
+                break
+    return got
+
+
+def _service_env(path: Path) -> dict:
+    import os
+
+    return {**os.environ, "NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "3000000"}
+
+
+def _watchdog_gaps(got: list[tuple[float, str]], since: float = 0.0) -> float:
+    times = [t for t, m in got if m == "WATCHDOG=1" and t >= since]
+    assert len(times) >= 5, got[-10:]
+    return max(b - a for a, b in zip(times, times[1:]))
+
+
+def test_watchdog_pinged_while_waiting_for_the_autopilot(tmp_path):
+    """A Pi that boots before mavlink-router: no autopilot yet. The service is READY, says what
+    it waits for in STATUS=, and keeps the watchdog fed (WatchdogSec=3 must not restart it)."""
+    from sitl.process import free_port
+
+    sock, path = _notify_socket(tmp_path)
+    with sock:
+        proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "run", "--connect",
+                                 f"tcp:127.0.0.1:{free_port()}", "--duration", "4"],
+                                env=_service_env(path), stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        got = _collect(sock, proc, 120)
+        _, err = proc.communicate(timeout=30)
+    msgs = [m for _, m in got]
+    assert proc.returncode == 0, err[-2000:]
+    assert "READY=1" in msgs
+    ready_at = next(t for t, m in got if m == "READY=1")
+    assert any(m.startswith("STATUS=waiting for the autopilot on tcp:127.0.0.1:") for m in msgs)
+    assert any(m.startswith("STATUS=WAIT_LINK") for m in msgs)
+    assert _watchdog_gaps(got, ready_at) < 1.0
+
+
+def test_watchdog_pinged_in_failsafe(tmp_path):
+    """After a fault (here: stale telemetry, the vehicle's process stopped for a second) the
+    service sits in FAILSAFE until the pilot clears it: that is a healthy service doing its job,
+    so the watchdog keeps being pinged."""
+    import os
+    import signal
+    import time
+
+    from sitl.process import sitl_process
+    from sitl.testing import MavClient
+
+    sock, path = _notify_socket(tmp_path)
+    with sock, sitl_process(scenario="none", duration=120, extra=["--depth", "12",
+                                                                   "--param", "FS_PILOT_INPUT=0"]) as (sitl, url):
+        proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "run", "--connect", url,
+                                 "--engage-now", "--duration", "14", "--status-period", "0.2"],
+                                env=_service_env(path), stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        got: list[tuple[float, str]] = []
+        with MavClient(int(url.rsplit(":", 1)[1]), source_system=250) as gcs:
+            gcs.wait("HEARTBEAT")
+            gcs.arm()
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and not any(m.startswith("STATUS=ACTIVE") for _, m in got):
+                got += _collect_for(sock, 0.5)
+            assert any(m.startswith("STATUS=ACTIVE") for _, m in got), got[-5:]
+            os.kill(sitl.pid, signal.SIGSTOP)      # the vehicle goes silent: stale telemetry
+            got += _collect_for(sock, 1.0)
+            os.kill(sitl.pid, signal.SIGCONT)
+            got += _collect(sock, proc, 120)
+        _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err[-2000:]
+    failsafe_at = [t for t, m in got if m.startswith("STATUS=FAILSAFE")]
+    assert failsafe_at, err[-2000:]
+    assert "stale telemetry" in err or "heartbeat lost" in err
+    assert _watchdog_gaps(got, failsafe_at[0]) < 1.0
+
+
+def _collect_for(sock, seconds: float) -> list[tuple[float, str]]:
+    import time
+
+    got: list[tuple[float, str]] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            got.append((time.monotonic(), sock.recv(4096).decode()))
+        except OSError:
+            pass
+    return got

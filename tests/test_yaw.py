@@ -230,13 +230,13 @@ def test_relative_sine_engages_at_any_heading(vehicle, preset, heading):
     assert perr[late].mean() <= 1.2 * north[late].mean() + 0.003
 
 
-@pytest.mark.parametrize("preset", ["realtime", "tracking"])
-@pytest.mark.parametrize("heading", HEADINGS + FIELD)
+# the field headings (the ones that failed on real ArduSub) are flown with the realtime preset
+# only: IPOPT is slow, and the 8 spread headings already cover the tracking preset
+@pytest.mark.parametrize("preset, heading", [(p, h) for p in ("realtime", "tracking")
+                                             for h in HEADINGS + (FIELD if p == "realtime" else [])])
 def test_large_yaw_error_converges_at_a_bounded_rate(vehicle, preset, heading):
     """The old behaviour's reference (north) from any heading: no QP breakdown, the yaw error
     removed at about yaw.rate_max (|r| bounded), then the position held as in the north case."""
-    if preset == "tracking" and heading in FIELD:
-        pytest.skip("the field headings are flown with the realtime preset (IPOPT is slow)")
     err0 = abs(math.radians(heading))
     duration = err0 / RATE_MAX + 1.5
     ref = HoldAfter(load_trajectory("hold").placed(START, 0.0), 100.0)
@@ -320,7 +320,7 @@ def _emulator_flight(heading, seconds=3.0):
     on the relative sine; returns (solver failures, true yaw, position errors, displacement)."""
     from companion.supervisor import Mode
     from sitl.lockstep import flight
-    x0 = [0.0, 0.0, 1.0, 0.0, 0.0, math.radians(heading)] + [0.0] * 6
+    x0 = [0.0, 0.0, 12.0, 0.0, 0.0, math.radians(heading)] + [0.0] * 6
     with flight(emulator={"x0": x0}, trajectory="sine", placement="relative") as f:
         f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
         f.gcs.arm()

@@ -54,7 +54,9 @@ def build_parser(mods: dict[str, object] | None = None) -> argparse.ArgumentPars
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from companion.console import setup_logging
+
+    setup_logging(logging.INFO)
     mods = _available()
     args = build_parser(mods).parse_args(argv)
     try:

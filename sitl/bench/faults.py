@@ -51,13 +51,28 @@ _CODES = {0, 65534, 65535}  # ignore / release codes on channels 9-16 (not a PWM
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--json", type=Path, default=Path("out/bench/faults.json"))
+    from companion import cliargs
+
+    names = [c.name for c in grid(False)]
+    p.add_argument("--json", type=cliargs.output_file, default="out/bench/faults.json", metavar="FILE",
+                   help="write the results here (default out/bench/faults.json)")
     p.add_argument("--quick", action="store_true", help="fewer cells, shorter flights (a couple of minutes)")
-    p.add_argument("--flight", type=float, default=None, help="s ACTIVE per loss/delay cell (default 15, quick 8)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--cells", nargs="*", default=None, help="only the cells whose name contains one of these")
-    p.add_argument("--fuzz", type=int, default=None, metavar="N",
-                   help="run N fuzz cases per target instead of the fault grid")
+    p.add_argument("--flight", type=cliargs.positive_float, default=None, metavar="S",
+                   help="s ACTIVE per loss/delay cell (default 15, quick 8)")
+    p.add_argument("--seed", type=cliargs.seed, default=1, help="seed of the fault proxy and fuzz (default 1)")
+    p.add_argument("--cells", nargs="*", default=None, metavar="TEXT", type=_cell_filter,
+                   help="only the cells whose name contains one of these; cells: "
+                        + ", ".join(names).replace("%", "%%"))
+    p.add_argument("--fuzz", type=cliargs.positive_int, default=None, metavar="N",
+                   help="run N fuzz cases (>= 1) per target instead of the fault grid")
+
+
+def _cell_filter(text: str) -> str:
+    """A --cells filter must match at least one cell of the full grid."""
+    if not any(text in c.name for c in grid(False)):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} matches no cell (cells: {', '.join(c.name for c in grid(False))})")
+    return text
 
 
 # ---------------------------------------------------------------------------------------------
@@ -267,6 +282,7 @@ def run_cell(cell: Cell, args: argparse.Namespace, flight_s: float) -> Result:
     ground = Ground(sitl.ports[1])
     cfg = load_companion_config("companion.yaml", connect=proxy.url)
     comp = Companion(cfg)
+    comp.prepare()
     ticks: list[tuple[float, Any, bool]] = []         # (now, mode, non-neutral pwm sent)
     errs: list[float] = []
     st: dict[str, Any] = {"phase": "standby", "t": time.monotonic(), "fault": math.nan,
@@ -756,16 +772,28 @@ def run(args: argparse.Namespace) -> int:
         cells = [c for c in cells if any(s in c.name for s in args.cells)]
     results = []
     t0 = time.monotonic()
-    for c in cells:
-        print(f"rov-bench faults: {c.name} ...", flush=True)
-        try:
-            r = run_kill_cell(args) if c.kind == "kill" else run_cell(c, args, flight)
-        except Exception as exc:  # noqa: BLE001 - one broken cell is reported, the grid goes on
-            r = Result(c.name)
-            r.fail(f"{type(exc).__name__}: {exc}")
-        results.append(r)
-        state = ("ran" if r.ok else "INCOMPLETE") + (", safe" if r.safe else ", UNSAFE")
-        print(f"  {r.wall_s:.0f} s, {state}; {'; '.join(r.notes)}", flush=True)
+    from companion.console import Progress
+
+    progress = Progress(len(cells), "rov-bench faults")
+
+    def say(line: str) -> None:
+        """Print above the live progress line (erased first, drawn again after)."""
+        progress.status.erase()
+        print(line, flush=True)
+        progress.status.redraw()
+
+    with progress:
+        for c in cells:
+            say(f"rov-bench faults: {c.name} ...")
+            try:
+                r = run_kill_cell(args) if c.kind == "kill" else run_cell(c, args, flight)
+            except Exception as exc:  # noqa: BLE001 - one broken cell is reported, the grid goes on
+                r = Result(c.name)
+                r.fail(f"{type(exc).__name__}: {exc}")
+            results.append(r)
+            state = ("ran" if r.ok else "INCOMPLETE") + (", safe" if r.safe else ", UNSAFE")
+            say(f"  {r.wall_s:.0f} s, {state}; {'; '.join(r.notes)}")
+            progress.advance(1, f"last: {c.name}, {state}")
     head = (f"{'cell':24s} {'err mean/max m':>15s} {'to neutral s':>12s} {'resumed':>8s} "
             f"{'fresh engage':>13s} {'PWM out':>7s} {'non-neutral':>11s} {'releases'}")
     print()

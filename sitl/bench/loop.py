@@ -4,7 +4,7 @@ Measures, while the companion is ACTIVE on the sine: tick start lateness against
 (period jitter), the spread of tick-to-tick intervals, overruns, the tick's own duration (wall
 and CPU time: the difference is time the process was not running), and the
 latency from reading telemetry (start of the tick, when ATTITUDE/LOCAL_POSITION_NED are taken
-from the socket) to the override handed to the socket. Targets (issue 6): zero overruns at
+from the socket) to the override handed to the socket. Targets: zero overruns at
 20 Hz, p99 latency under 5 ms. First it measures an empty sleep loop at the same period: the
 wake-up lateness the machine itself imposes (on a shared VM it is not zero).
 """
@@ -15,7 +15,6 @@ import argparse
 import json
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -23,11 +22,22 @@ HELP = "real-time loop jitter, overruns and telemetry -> override latency agains
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=30.0, help="seconds ACTIVE (default 30)")
-    p.add_argument("--rate", type=float, default=None, help="loop rate, Hz (default: config)")
-    p.add_argument("--preset", default=None, help="controller preset (default: config)")
-    p.add_argument("--scenario", default="current")
-    p.add_argument("--json", type=Path, default=Path("out/bench/loop.json"))
+    from companion import cliargs
+    from companion.settings import PRESETS
+    from sitl.disturbances import CONDITIONS_FILE
+
+    presets = cliargs.known_names("controller.yaml", PRESETS)
+    conditions = cliargs.known_names(CONDITIONS_FILE, ["none", "current", "random", "waves", "model"])
+    p.add_argument("--duration", type=cliargs.positive_float, default=30.0, metavar="S",
+                   help="seconds ACTIVE (default 30)")
+    p.add_argument("--rate", type=cliargs.float_in(1.0, 200.0, " Hz"), default=None, metavar="HZ",
+                   help="loop rate, Hz, in [1, 200] (default: config)")
+    p.add_argument("--preset", default=None, choices=presets, metavar="NAME",
+                   help=cliargs.choices_help("controller preset", presets) + " (default: config)")
+    p.add_argument("--scenario", default="current", choices=conditions, metavar="NAME",
+                   help=cliargs.choices_help("disturbance condition", conditions, "current"))
+    p.add_argument("--json", type=cliargs.output_file, default="out/bench/loop.json", metavar="FILE",
+                   help="write the results here (default out/bench/loop.json)")
 
 
 def _stats(ms: np.ndarray) -> dict[str, float]:
@@ -59,11 +69,12 @@ def run(args: argparse.Namespace) -> int:
     from sitl.testing import MavClient
 
     overrides = dict(rate_hz=args.rate, controller_preset=args.preset)
+    load_companion_config("companion.yaml", **overrides)   # bad config: one line, before anything
     idle = _idle_sleep_lateness(period=1.0 / (args.rate or 20.0), ticks=100)
-    load_companion_config("companion.yaml", **overrides)
     with sitl_process(scenario=args.scenario, duration=args.duration + 120) as (_proc, url):
         cfg = load_companion_config("companion.yaml", connect=url, **overrides)
         comp = Companion(cfg, engage_now=True)
+        comp.prepare()
         durations: list[float] = []
         latency: list[float] = []
         starts: list[float] = []

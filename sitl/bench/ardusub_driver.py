@@ -87,7 +87,8 @@ class Pilot:
         self._thread.start()
         if not self.wait(lambda: self.hb, timeout):
             raise ScenarioError(f"no HEARTBEAT from ArduSub on {url} within {timeout:g} s")
-        for msg_id, hz in ((36, 20.0), (32, 10.0), (30, 10.0)):   # SERVO_OUTPUT_RAW, LOCAL_POSITION_NED, ATTITUDE
+        # HEARTBEAT at 10 Hz (the mode at a restore to 0.1 s), SERVO_OUTPUT_RAW, LOCAL_POSITION_NED, ATTITUDE
+        for msg_id, hz in ((0, 10.0), (36, 20.0), (32, 10.0), (30, 10.0)):
             self.command(511, msg_id, 1e6 / hz)
 
     # -- sending (one writer at a time) --
@@ -479,6 +480,10 @@ class Session:
         bits = []
         if row.details["release_line"]:
             bits.append(row.details["release_line"].split("supervisor: ", 1)[1])
+        else:
+            bits.append(f"NO RELEASE: the companion stayed {c.state()}")
+            resumed = False           # never left ACTIVE: not a resume
+            row.details["resumed_by_itself"] = False
         bits.append(f"functions {'restored' if restored else 'NOT restored'}")
         if ev is None:
             bits.append("no PARAM_VALUE restoring Motor functions seen")
@@ -536,6 +541,13 @@ class Session:
         t_cont = time.monotonic()
         c.signal(signal.SIGCONT)
         self._release_checks(row, t, (MANUAL,))
+        held = {pwm for tt, pwm in list(self.pilot.servo) if t + 0.2 <= tt <= t_cont}
+        row.details["distinct_outputs_while_stopped"] = len(held)
+        if not row.details["release_line"]:
+            row.note += (f"; while it was stopped the thrusters kept {len(held)} distinct output(s) "
+                         f"(RC_OVERRIDE_TIME 3 s > the 2 s stop)")
+            if self.comp.state() == "ACTIVE":    # the pilot takes it back for the next scenario
+                self._pilot_manual(Row("-", self.heading))
         ttn_cont = self.pilot.time_to_neutral(t_cont)
         row.details["neutral_after_sigcont_s"] = None if ttn_cont is None else round(ttn_cont, 2)
         if row.time_to_neutral_s is not None:

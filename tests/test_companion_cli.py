@@ -12,7 +12,7 @@ import pytest
 from companion.cli import main
 from companion.supervisor import Mode
 from sitl.emulator import load_sitl_config
-from sitl.lockstep import flight
+from sitl.lockstep import DEEP_START, flight
 from sitl.testing import MavClient, running_emulator
 
 MOTORS = list(range(33, 41))
@@ -59,7 +59,8 @@ def test_sigterm_releases_and_restores():
     this test, so ArduSub's pilot-input failsafe (FS_PILOT_INPUT) is off: with it on, the idle
     vehicle would refuse to arm or disarm after FS_PILOT_TIMEOUT, as it should.
     """
-    with running_emulator(params={"FS_PILOT_INPUT": 0}) as emu, MavClient(emu.ports[0], source_system=250) as gcs:
+    with running_emulator(params={"FS_PILOT_INPUT": 0}, x0=DEEP_START) as emu, \
+            MavClient(emu.ports[0], source_system=250) as gcs:
         url = f"tcp:127.0.0.1:{emu.ports[0]}"
         proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "run", "--connect", url,
                                  "--engage-now", "--status-period", "0", "--preset", "paper"],

@@ -15,6 +15,7 @@ import pytest
 from companion.service import Companion
 from companion.settings import load_companion_config
 from companion.supervisor import Mode
+from sitl.lockstep import DEEP_START
 from sitl.emulator import Emulator
 from sitl.testing import MavClient
 
@@ -55,7 +56,7 @@ class Bench:
         self.offset += self.down_time          # the companion's clock never goes back
         self.down_time = 0.0
         self.emu = Emulator(listen=[f"tcp:127.0.0.1:{p}" for p in self.ports], lockstep=True,
-                            params_file=self.params_file, params=PARAMS)
+                            params_file=self.params_file, params=PARAMS, x0=DEEP_START)
         self.emu.start()
         self.gcs = MavClient(self.ports[1], source_system=250)
 

@@ -174,8 +174,9 @@ def test_guided_refused_without_position_as_ardusub(late):
         assert (text.severity, text.text) == (4, f"Mode change failed: {name} requires position")
         assert emu.snapshot().mode_name == "MANUAL"
     gcs.mav.set_mode_send(1, 1, 4)                          # SET_MODE: the text, no ACK (4.7 real)
+    assert gcs.wait("STATUSTEXT").text == "Mode change failed: GUIDED requires position"
     msgs, _ = until_ack(gcs)
-    assert [m.text for m in of(msgs, "STATUSTEXT")] == ["Mode change failed: GUIDED requires position"]
+    assert not [m for m in of(msgs, "COMMAND_ACK") if m.command == 11]
     assert emu.snapshot().mode_name == "MANUAL"
     assert gcs.set_mode(2).result == 0                      # ALT_HOLD needs depth only
     assert gcs.arm().result == 0

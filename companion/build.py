@@ -53,7 +53,7 @@ class ControllerBuild(Generic[T]):
     def elapsed(self) -> float:
         return self.seconds if self._done.is_set() else time.monotonic() - self._started
 
-    def _build(self, on_compile: Callable[[str, float, float], None]) -> None:
+    def _build(self, on_compile: Callable[[str, float, float], None] | None = None) -> None:
         self._started = time.monotonic()
         try:
             with compile_watch(on_compile):
@@ -89,12 +89,8 @@ class ControllerBuild(Generic[T]):
         log.warning("building the controller while connected (it was not built before the link "
                     "opened): outputs stay neutral and engage waits until it is ready")
 
-        def on_compile(name: str, elapsed: float, estimate: float) -> None:
-            return None
-
         self._started = time.monotonic()
-        self._thread = threading.Thread(target=self._build, args=(on_compile,),
-                                        name="controller-build", daemon=True)
+        self._thread = threading.Thread(target=self._build, name="controller-build", daemon=True)
         self._thread.start()
 
     def wait(self, timeout: float | None = None) -> bool:

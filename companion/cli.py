@@ -27,7 +27,7 @@ from companion.link import Link, LinkError, PWM_NEUTRAL
 from companion.loop import RateLoop
 from companion.preflight import MOTOR_FUNCTION_BASE, RCIN_FUNCTION_BASE, PreflightError
 from companion.sdnotify import Notifier
-from companion.settings import OUTPUTS, PRESETS, TRAJECTORIES, load_companion_config
+from companion.settings import OUTPUTS, TRAJECTORIES, load_companion_config
 
 __all__ = ["main", "run_service", "restore_vehicle"]
 
@@ -48,7 +48,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    presets = cliargs.known_names("controller.yaml", PRESETS)
+    presets = cliargs.preset_names()
     parser = cliargs.Parser(prog="rov-companion", description=cliargs.plain(__doc__.splitlines()[0]))
     sub = parser.add_subparsers(dest="command", metavar="COMMAND",
                                 help="run (the default), build or restore-vehicle")
@@ -203,7 +203,6 @@ def run_service(args: argparse.Namespace) -> int:
 def restore_vehicle(args: argparse.Namespace) -> int:
     """Neutral on channels 9-16; the vehicle disarmed or in MANUAL (asked for, and confirmed);
     then SERVO1..8_FUNCTION from RCIN9..16 back to Motor1..8."""
-    from companion.service import ARMED_FLAG
     from companion.settings import mode_name
 
     cfg = _load(args)
@@ -235,12 +234,10 @@ def restore_vehicle(args: argparse.Namespace) -> int:
         request = SafeModeRequest(link, cfg.release_mode)
 
         def safe() -> bool:
-            hb = link.vehicle_heartbeat
-            return request.step(time.monotonic(), bool(hb.base_mode & ARMED_FLAG), int(hb.custom_mode))
+            return request.step(time.monotonic(), link.vehicle_armed, link.vehicle_mode)
 
         if not link.wait(safe, args.timeout / 2, on_message=request.on_message):
-            hb = link.vehicle_heartbeat
-            print(f"rov-companion: error: the vehicle is armed in {mode_name(int(hb.custom_mode))} and did not "
+            print(f"rov-companion: error: the vehicle is armed in {mode_name(link.vehicle_mode or 0)} and did not "
                   f"switch to {mode_name(cfg.release_mode)}: not giving ArduSub its motors back (it would fly "
                   f"them); select {mode_name(cfg.release_mode)} or disarm, then run restore-vehicle again",
                   file=sys.stderr)

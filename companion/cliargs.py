@@ -55,6 +55,20 @@ def known_names(path: str, fallback: Sequence[str]) -> list[str]:
     return names or list(fallback)
 
 
+def preset_names() -> list[str]:
+    """The controller presets of config/controller.yaml (the choices of every --preset)."""
+    from companion.settings import PRESETS
+
+    return known_names("controller.yaml", PRESETS)
+
+
+def reference_names() -> list[str]:
+    """The trajectories of config/scenarios/trajectories.yaml (the benches' --trajectory)."""
+    from companion.reference import TRAJECTORIES_FILE
+
+    return known_names(TRAJECTORIES_FILE, ["sine", "helix", "hold"])
+
+
 def choices_help(text: str, choices: Iterable[str], default: object = None) -> str:
     """``text`` followed by the allowed values (and the default, if any), as an argparse help."""
     out = f"{text}: {', '.join(str(c) for c in choices)}"

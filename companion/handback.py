@@ -38,12 +38,14 @@ class SafeModeRequest:
         self.safe_mode = safe_mode
         self.resend = resend
         self._sent = -math.inf
-        self.requests = 0
+        self.requests = 0           # mode requests sent, in all
         self.acknowledged = False
+        self.asked = False          # a request sent since the last reset
 
     def reset(self) -> None:
         self._sent = -math.inf
         self.acknowledged = False
+        self.asked = False
 
     def on_message(self, msg) -> None:
         """ArduSub's COMMAND_ACK ACCEPTED of our MAV_CMD_DO_SET_MODE also confirms the switch
@@ -60,6 +62,7 @@ class SafeModeRequest:
         if now - self._sent >= self.resend:
             self._sent = now
             self.requests += 1
+            self.asked = True
             self.link.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE,
                               mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, self.safe_mode)
         return False

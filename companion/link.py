@@ -138,6 +138,18 @@ class Link:
     def is_open(self) -> bool:
         return self.conn is not None
 
+    @property
+    def vehicle_armed(self) -> bool:
+        """Armed, as the vehicle's last HEARTBEAT says (False before any)."""
+        hb = self.vehicle_heartbeat
+        return bool(hb is not None and hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def vehicle_mode(self) -> int | None:
+        """ArduSub's custom_mode from the vehicle's last HEARTBEAT (None before any)."""
+        hb = self.vehicle_heartbeat
+        return None if hb is None else int(hb.custom_mode)
+
     def heartbeat_age(self, now: float | None = None) -> float:
         return (self.clock() if now is None else now) - self.last_vehicle_heartbeat
 

@@ -351,7 +351,7 @@ _watch: CompileWatch | None = None
 
 
 @contextmanager
-def compile_watch(callback: CompileWatch):
+def compile_watch(callback: CompileWatch | None):
     """Within the block, ``callback(name, elapsed_s, estimate_s)`` is called while code compiles
     (progress for a person, and a keep-alive for a watchdog)."""
     global _watch

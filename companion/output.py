@@ -165,14 +165,10 @@ class MixerOutput:
         self.last_send = 0.0
         self._deadline = math.inf
 
-    def _vehicle_mode(self) -> int | None:
-        hb = self.link.vehicle_heartbeat
-        return None if hb is None else int(hb.custom_mode)
-
     def begin(self, now: float) -> None:
         self.ready = False
         self.neutral()
-        if self._vehicle_mode() != self.MANUAL:
+        if self.link.vehicle_mode != self.MANUAL:
             self.link.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE,
                               mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, self.MANUAL)
         self._deadline = now + self.mode_timeout
@@ -180,7 +176,7 @@ class MixerOutput:
     def engage_step(self, now: float) -> bool | None:
         if self.ready:
             return True
-        if self._vehicle_mode() == self.MANUAL:
+        if self.link.vehicle_mode == self.MANUAL:
             self.ready = True
             log.info("mixer output: vehicle in MANUAL, sending channels 1-6")
             return True

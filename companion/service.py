@@ -40,8 +40,6 @@ __all__ = ["Companion", "TickReport", "disarm_cause"]
 
 log = logging.getLogger(__name__)
 
-ARMED_FLAG = 128   # MAV_MODE_FLAG_SAFETY_ARMED
-
 #: what ArduSub says before it disarms or changes mode by itself (ArduSub/failsafe.cpp), as the
 #: pilot would name it
 _FAILSAFE_TEXTS = (("lost manual control", "pilot input failsafe"),
@@ -150,7 +148,6 @@ class Companion:
         self._release_started = 0.0
         self.safe_mode = SafeModeRequest(self.link, cfg.release_mode)
         self._handback_waiting_said = False
-        self._own_mode: int | None = None   # the mode the companion last asked ArduSub for
         self._plan: MissionPlan | None = None
         self._plan_at = -math.inf
         self._rates_checked = -math.inf
@@ -160,6 +157,7 @@ class Companion:
         self._waiting_for, self._waiting_since, self._waiting_warned = "", 0.0, False
         self.blocking_work = False   # set by a tick that did blocking setup (preflight)
         self.build = ControllerBuild(self._make_controller)
+        self._build_error_said = False
         self._was_armed = False
         self.disarm_reason: str | None = None   # why the vehicle last disarmed, when it says
         self._texts: list[tuple[float, int, str]] = []   # recent STATUSTEXT (time, severity, text)
@@ -186,7 +184,7 @@ class Companion:
             self.controller = self.build.result
             log.info("controller ready after %.1f s of building", self.build.seconds)
             return True
-        if self.build.failed and not getattr(self, "_build_error_said", False):
+        if self.build.failed and not self._build_error_said:
             self._build_error_said = True
             log.error("the controller could not be built: %s", self.build.error)
         return False
@@ -194,13 +192,11 @@ class Companion:
     # -- vehicle status from the heartbeat --------------------------------------------------
     @property
     def armed(self) -> bool:
-        hb = self.link.vehicle_heartbeat
-        return bool(hb is not None and hb.base_mode & ARMED_FLAG)
+        return self.link.vehicle_armed
 
     @property
     def vehicle_mode(self) -> int | None:
-        hb = self.link.vehicle_heartbeat
-        return None if hb is None else int(hb.custom_mode)
+        return self.link.vehicle_mode
 
     # -- link management --------------------------------------------------------------------
     def _ensure_link(self, now: float) -> None:
@@ -326,7 +322,6 @@ class Companion:
             # go back only once the vehicle is in MANUAL or disarmed; until then they get nothing
             # from us and ArduSub drops them to 0 us after RC_OVERRIDE_TIME
             self.safe_mode.step(self.clock(), self.armed, self.vehicle_mode)
-            self._own_mode = self.cfg.release_mode
             raise PreflightIncomplete(
                 f"preflight: SERVO functions were left in passthrough and the vehicle is armed in "
                 f"{mode_name(self.vehicle_mode or 0)}: asking for {mode_name(self.cfg.release_mode)} "
@@ -446,7 +441,8 @@ class Companion:
             controller_ready=built,
             limits_ok=limits_ok, limit_reason=why,
             stop_requested=self.stop_requested,
-            vehicle_mode=self.vehicle_mode, companion_mode=self._own_mode,
+            vehicle_mode=self.vehicle_mode,
+            companion_mode=self.cfg.release_mode if self.safe_mode.asked else None,
         )
 
     def _say_waiting(self, now: float, why: str) -> None:
@@ -569,7 +565,6 @@ class Companion:
             return True
         if self.safe_mode.step(now, self.armed, vm):
             return True
-        self._own_mode = self.cfg.release_mode
         if now - self._release_started > 2.0 and not self._handback_waiting_said:
             self._handback_waiting_said = True
             log.warning("release: the vehicle has not confirmed %s (it is in %s, %s): thrusters held at "
@@ -581,7 +576,7 @@ class Companion:
     def _engage(self, now: float, x: np.ndarray) -> None:
         """Engage: ask the output for control; the mission starts once the output is ready."""
         self._engaged_mode = self.vehicle_mode
-        self._own_mode = None
+        self.safe_mode.reset()
         self._engage_used = True
         self._reboots_at_engage = self.estimator.reboots
         self._origin = x[:3].copy()      # the radius limit is measured from here from the first tick

@@ -23,7 +23,7 @@ import time
 
 from companion import cliargs
 from companion.config import ConfigError
-from sitl.disturbances import CONDITIONS_FILE
+from sitl.disturbances import condition_names
 
 __all__ = ["main", "build_parser"]
 
@@ -43,7 +43,7 @@ def _param(text: str) -> tuple[str, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    conditions = cliargs.known_names(CONDITIONS_FILE, ["none", "current", "random", "waves", "model"])
+    conditions = condition_names()
     p = cliargs.Parser(
         prog="rov-sitl", description=cliargs.plain(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,

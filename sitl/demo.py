@@ -29,11 +29,11 @@ log = logging.getLogger("rov-demo")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from companion.settings import PRESETS, TRAJECTORIES
-    from sitl.disturbances import CONDITIONS_FILE
+    from companion.settings import TRAJECTORIES
+    from sitl.disturbances import condition_names
 
-    conditions = cliargs.known_names(CONDITIONS_FILE, ["none", "current", "random", "waves", "model"])
-    presets = cliargs.known_names("controller.yaml", PRESETS)
+    conditions = condition_names()
+    presets = cliargs.preset_names()
     p = cliargs.Parser(prog="rov-demo", description=cliargs.plain(__doc__.split("\n\n")[0]))
     p.add_argument("--duration", type=cliargs.positive_float, default=60.0, metavar="S",
                    help="seconds of flight (> 0, default 60)")

@@ -20,6 +20,14 @@ __all__ = ["Condition", "load_condition", "condition_names", "Disturbance", "CON
 CONDITIONS_FILE = "scenarios/conditions.yaml"
 
 
+def condition_names() -> list[str]:
+    """The disturbance conditions of config/scenarios/conditions.yaml (every --scenario and
+    --condition choice)."""
+    from companion.cliargs import known_names
+
+    return known_names(CONDITIONS_FILE, ["none", "current", "random", "waves", "model"])
+
+
 @dataclass(frozen=True)
 class Condition:
     name: str
@@ -50,10 +58,6 @@ class Disturbance:
                 v[axis] += amp * np.sin(omega * t)
             return v
         return self._zero
-
-
-def condition_names(path: str | os.PathLike[str] = CONDITIONS_FILE) -> list[str]:
-    return read_yaml(path).keys()
 
 
 def load_condition(name: str, path: str | os.PathLike[str] = CONDITIONS_FILE) -> Condition:

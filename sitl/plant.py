@@ -61,7 +61,7 @@ def buoyancy_wrench(vehicle: Vehicle, eta: np.ndarray) -> np.ndarray:
 
 def wet_thrusters(x: np.ndarray, positions: np.ndarray, surface_z: float) -> np.ndarray:
     """(n,) bool: thrusters (body positions ``positions``, n x 3) below the surface at state ``x``."""
-    phi, theta, psi = float(x[3]), float(x[4]), float(x[5])
+    phi, theta = float(x[3]), float(x[4])
     # third row of R_zyx(phi, theta, psi): the NED z of a body vector
     row = np.array([-np.sin(theta), np.cos(theta) * np.sin(phi), np.cos(theta) * np.cos(phi)])
     return float(x[2]) + np.asarray(positions, dtype=float) @ row > float(surface_z)

@@ -10,7 +10,6 @@ import math
 import numpy as np
 import pytest
 
-from companion.model import load_vehicle
 from sitl.ardusub import MODES, sys_status_flags
 from sitl.emulator import load_sitl_config
 from sitl.params import MAV_PARAM_TYPE, ParamStore, load_profile

@@ -55,8 +55,8 @@ def _notify_socket(tmp_path: Path):
     return sock, path
 
 
-def _collect(sock, proc, timeout: float) -> list[tuple[float, str]]:
-    """Every sd_notify datagram, with its arrival time, until the process ends."""
+def _collect(sock, proc=None, timeout: float = 120.0) -> list[tuple[float, str]]:
+    """Every sd_notify datagram, with its arrival time, for ``timeout`` s or until ``proc`` ends."""
     import time
 
     got: list[tuple[float, str]] = []
@@ -65,7 +65,7 @@ def _collect(sock, proc, timeout: float) -> list[tuple[float, str]]:
         try:
             got.append((time.monotonic(), sock.recv(4096).decode()))
         except OSError:      # timeout: is it still running?
-            if proc.poll() is not None:
+            if proc is not None and proc.poll() is not None:
                 break
     return got
 
@@ -128,10 +128,10 @@ def test_watchdog_pinged_in_failsafe(tmp_path):
             gcs.arm()
             deadline = time.monotonic() + 60
             while time.monotonic() < deadline and not any(m.startswith("STATUS=ACTIVE") for _, m in got):
-                got += _collect_for(sock, 0.5)
+                got += _collect(sock, timeout=0.5)
             assert any(m.startswith("STATUS=ACTIVE") for _, m in got), got[-5:]
             os.kill(sitl.pid, signal.SIGSTOP)      # the vehicle goes silent: stale telemetry
-            got += _collect_for(sock, 1.0)
+            got += _collect(sock, timeout=1.0)
             os.kill(sitl.pid, signal.SIGCONT)
             got += _collect(sock, proc, 120)
         _, err = proc.communicate(timeout=30)
@@ -141,15 +141,3 @@ def test_watchdog_pinged_in_failsafe(tmp_path):
     assert "stale telemetry" in err or "heartbeat lost" in err
     assert _watchdog_gaps(got, failsafe_at[0]) < 1.0
 
-
-def _collect_for(sock, seconds: float) -> list[tuple[float, str]]:
-    import time
-
-    got: list[tuple[float, str]] = []
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        try:
-            got.append((time.monotonic(), sock.recv(4096).decode()))
-        except OSError:
-            pass
-    return got

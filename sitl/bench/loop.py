@@ -23,11 +23,10 @@ HELP = "real-time loop jitter, overruns and telemetry -> override latency agains
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from companion import cliargs
-    from companion.settings import PRESETS
-    from sitl.disturbances import CONDITIONS_FILE
+    from sitl.disturbances import condition_names
 
-    presets = cliargs.known_names("controller.yaml", PRESETS)
-    conditions = cliargs.known_names(CONDITIONS_FILE, ["none", "current", "random", "waves", "model"])
+    presets = cliargs.preset_names()
+    conditions = condition_names()
     p.add_argument("--duration", type=cliargs.positive_float, default=30.0, metavar="S",
                    help="seconds ACTIVE (default 30)")
     p.add_argument("--rate", type=cliargs.float_in(1.0, 200.0, " Hz"), default=None, metavar="HZ",

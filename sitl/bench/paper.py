@@ -26,9 +26,9 @@ from companion.config import ConfigError, read_yaml
 from companion.console import Progress
 from companion.control import load_controller_config, preset_names
 from companion.model import load_vehicle
-from companion.reference import TRAJECTORIES_FILE, load_trajectory
+from companion.reference import load_trajectory
 from sitl.closed_loop import RunResult, simulate
-from sitl.disturbances import CONDITIONS_FILE, load_condition
+from sitl.disturbances import condition_names, load_condition
 from sitl.figures import (DPI, NED_LABELS, REF_STYLE, TRANSIENT_S, error_stats, shade_transient,
                           style)
 
@@ -57,9 +57,9 @@ QUICK_HELP = (f"{' and '.join(TRAJECTORIES)} x {', '.join(QUICK_CONDITIONS)} x N
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    presets = cliargs.known_names("controller.yaml", ["paper", "tracking", "realtime"])
-    trajectories = cliargs.known_names(TRAJECTORIES_FILE, TRAJECTORIES)
-    conditions = cliargs.known_names(CONDITIONS_FILE, CONDITIONS)
+    presets = cliargs.preset_names()
+    trajectories = cliargs.reference_names()
+    conditions = condition_names()
     p.add_argument("--out", type=cliargs.output_dir, default="out/paper", metavar="DIR",
                    help="output folder (default out/paper)")
     p.add_argument("--duration", type=cliargs.positive_float, default=100.0, metavar="S",

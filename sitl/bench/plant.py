@@ -14,16 +14,16 @@ import numpy as np
 
 from companion import cliargs
 from companion.model import inverse_dynamics, load_vehicle
-from companion.reference import TRAJECTORIES_FILE, load_trajectory
-from sitl.disturbances import CONDITIONS_FILE, load_condition
+from companion.reference import load_trajectory
+from sitl.disturbances import condition_names, load_condition
 from sitl.plant import Plant
 
 HELP = "open-loop feed-forward flight of a reference on the truth plant (model sanity check)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    trajectories = cliargs.known_names(TRAJECTORIES_FILE, ["sine", "helix", "hold"])
-    conditions = cliargs.known_names(CONDITIONS_FILE, ["none", "current", "random", "waves", "model"])
+    trajectories = cliargs.reference_names()
+    conditions = condition_names()
     p.add_argument("--trajectory", default="sine", choices=trajectories, metavar="NAME",
                    help=cliargs.choices_help("reference", trajectories, "sine"))
     p.add_argument("--condition", default="none", choices=conditions, metavar="NAME",

@@ -33,9 +33,9 @@ import numpy as np
 from companion import cliargs
 from companion.control import ControllerConfig, load_controller_config
 from companion.model import NX, load_vehicle, rk4
-from companion.reference import TRAJECTORIES_FILE, load_trajectory
+from companion.reference import load_trajectory
 from sitl.closed_loop import simulate
-from sitl.disturbances import CONDITIONS_FILE, load_condition
+from sitl.disturbances import condition_names, load_condition
 
 HELP = "NMPC solve times: IPOPT vs the real-time fast path (and do-mpc), L1, allocation, RSS"
 
@@ -43,9 +43,9 @@ SETUP_KEYS = ["name", "N", "dt", "median_ms", "p99_ms", "max_ms", "mean_error_m"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    presets = cliargs.known_names("controller.yaml", ["paper", "tracking", "realtime"])
-    trajectories = cliargs.known_names(TRAJECTORIES_FILE, ["sine", "helix", "hold"])
-    conditions = cliargs.known_names(CONDITIONS_FILE, ["none", "current", "random", "waves", "model"])
+    presets = cliargs.preset_names()
+    trajectories = cliargs.reference_names()
+    conditions = condition_names()
     p.add_argument("--json", type=cliargs.output_file, default=None, metavar="FILE", help="write the results here")
     p.add_argument("--preset", default="tracking", choices=presets, metavar="NAME",
                    help=cliargs.choices_help("controller preset whose OCP is timed", presets, "tracking"))

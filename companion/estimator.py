@@ -50,8 +50,14 @@ Innovation gating (the trust boundary's second line): each block of a sample (an
 position, velocity) must pass ``y' S^-1 y <= chi2(gate_probability, dof)``; a sample with a
 failing block is rejected whole and counted by reason. While not :attr:`~KalmanEstimator.active`,
 ``reinit_after`` consecutive rejected samples of one source re-initialise that source's states
-from the samples (a genuine jump: an EKF reset); while active, nothing re-initialises: the
-source's fused age (:meth:`~KalmanEstimator.ages`) grows until the service judges it stale.
+from the samples (a genuine jump: an EKF reset). While active, only the attitude does (after
+:data:`ACTIVE_ATTITUDE_REINIT` in a row): a run of
+ATTITUDE samples that the trust boundary accepted (steps within the physical limits) and the
+model does not predict means the model lost the rotation (thrust timing on a slow link, a tether
+tug), and the vehicle's AHRS is the better witness; flying on a prediction the samples contradict
+would be worse than either. The position never re-initialises while active: its source's fused
+age (:meth:`~KalmanEstimator.ages`) grows until the service judges it stale (a DVL glitch or an
+EKF reset mid-flight is a reason to stop, not to jump).
 
 Delay compensation. The telemetry latency is already accounted for by the sample times: a sample
 measured at ``t`` (the vehicle clock mapped by TIMESYNC and the arrivals) is fused at ``t`` and
@@ -77,9 +83,10 @@ import numpy as np
 from scipy.stats import chi2
 
 from companion.model import NU, NX, Rzyx, Vehicle, dynamics
+from companion.nmpc import FastCall, compiled
 
-__all__ = ["NS", "KalmanEstimator", "KalmanTuning", "command_delay", "delay_estimate",
-           "parse_tuning"]
+__all__ = ["ACTIVE_ATTITUDE_REINIT", "FUNCTION_NAMES", "NS", "KalmanEstimator", "KalmanTuning",
+           "TickBatch", "command_delay", "delay_estimate", "parse_tuning"]
 
 log = logging.getLogger(__name__)
 
@@ -179,9 +186,29 @@ def parse_tuning(sec: Any) -> KalmanTuning:
 # ---------------------------------------------------------------------------------------------
 # The model's functions (CasADi, built once per vehicle)
 # ---------------------------------------------------------------------------------------------
+#: the filter's CasADi functions, by name: (inputs) -> (outputs)
+#:   kf_predict (s, P, tau, h, q) -> (s', P'): one RK4 step of the process model and
+#:              P' = F P F' + diag(q), F the step's Jacobian
+#:   kf_step    (s, tau, h) -> s': the same step without the covariance (state prediction)
+#:   kf_update_attitude (s, P, z, r) -> (s', P', nis): ATTITUDE, six rows; nis per gate block
+#:              (angles, rates); the angle residuals wrapped to [-pi, pi]
+#:   kf_update_position (s, P, z, r) -> (s', P', nis): LOCAL_POSITION_NED, six rows: position
+#:              (x y z) and the NED velocity R(phi, theta, psi) v; blocks (position, velocity)
+#:   kf_update_depth    (s, P, z, r) -> (s', P', nis): z only (a held DVL fix); block (depth)
+#: Each update is the Kalman update with the Joseph form, y = z - h(s), S = H P H' + diag(r),
+#: K = P H' S^-1, s' = s + K y, P' = (I - K H) P (I - K H)' + K diag(r) K' (symmetrised),
+#: nis_b = y_b' S_bb^-1 y_b per block b.
+FUNCTION_NAMES = ("kf_predict", "kf_step", "kf_update_attitude", "kf_update_position",
+                  "kf_update_depth")
+#: gate blocks of each update: (name, rows of its measurement)
+_BLOCKS = {"kf_update_attitude": (("angles", (0, 1, 2)), ("rates", (3, 4, 5))),
+           "kf_update_position": (("position", (0, 1, 2)), ("velocity", (3, 4, 5))),
+           "kf_update_depth": (("depth", (0,)),)}
+
+
 @functools.lru_cache(maxsize=8)
-def _functions(vehicle: Vehicle) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """(step with Jacobian, step, position measurement with Jacobian) for ``vehicle``."""
+def _functions(vehicle: Vehicle) -> dict[str, ca.Function]:
+    """The filter's functions for ``vehicle`` (see :data:`FUNCTION_NAMES`), interpreted."""
     f = dynamics(vehicle)
     s = ca.SX.sym("s", NS)
     tau = ca.SX.sym("tau", NU)
@@ -195,11 +222,46 @@ def _functions(vehicle: Vehicle) -> tuple[ca.Function, ca.Function, ca.Function]
     k4 = f(x + h * k3, u, vc)
     s_next = ca.vertcat(x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), d)
     step_jac = ca.Function("kf_step_jac", [s, tau, h], [s_next, ca.jacobian(s_next, s)])
-    step = ca.Function("kf_step", [s, tau, h], [s_next])
+    out = {"kf_step": ca.Function("kf_step", [s, tau, h], [s_next])}
     R = Rzyx(s[3], s[4], s[5])
-    hp = ca.vertcat(s[0:3], R @ s[6:9])
-    meas = ca.Function("kf_pos", [s], [hp, ca.jacobian(hp, s)])
-    return step_jac, step, meas
+    meas = {"kf_update_attitude": ca.vertcat(s[3:6], s[9:12]),
+            "kf_update_position": ca.vertcat(s[0:3], R @ s[6:9]),
+            "kf_update_depth": s[2]}
+    m_s, m_P, m_tau, m_h, m_q = (ca.MX.sym("s", NS), ca.MX.sym("P", NS, NS), ca.MX.sym("tau", NU),
+                                 ca.MX.sym("h"), ca.MX.sym("q", NS))
+    sn, F = step_jac(m_s, m_tau, m_h)
+    out["kf_predict"] = ca.Function("kf_predict", [m_s, m_P, m_tau, m_h, m_q],
+                                    [sn, ca.mtimes([F, m_P, F.T]) + ca.diag(m_q)])
+    for name, hx in meas.items():
+        n = hx.shape[0]
+        hfun = ca.Function(name + "_h", [s], [hx, ca.jacobian(hx, s)])
+        z, r = ca.MX.sym("z", n), ca.MX.sym("r", n)
+        hz, H = hfun(m_s)
+        y = z - hz
+        if name == "kf_update_attitude":      # angle residuals on the circle
+            y = ca.vertcat(ca.atan2(ca.sin(y[0:3]), ca.cos(y[0:3])), y[3:6])
+        PHt = ca.mtimes(m_P, H.T)
+        S = ca.mtimes(H, PHt) + ca.diag(r)
+        K = ca.solve(S, PHt.T).T
+        IKH = ca.MX.eye(NS) - ca.mtimes(K, H)
+        P1 = ca.mtimes([IKH, m_P, IKH.T]) + ca.mtimes([K, ca.diag(r), K.T])
+        nis = [ca.mtimes(y[list(rows)].T, ca.solve(S[list(rows), list(rows)], y[list(rows)]))
+               for _, rows in _BLOCKS[name]]
+        out[name] = ca.Function(name, [m_s, m_P, z, r],
+                                [m_s + ca.mtimes(K, y), 0.5 * (P1 + P1.T), ca.vertcat(*nis)])
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_functions(vehicle: Vehicle) -> tuple[dict[str, ca.Function], dict]:
+    """:func:`_functions` as compiled C (companion.nmpc.compiled: cached on disk, interpreted
+    without a compiler). Returns (functions, {"compiled": all compiled, "compile_s": total})."""
+    fns, info = {}, {"compiled": True, "compile_s": 0.0}
+    for name, fn in _functions(vehicle).items():
+        fns[name], i = compiled(fn)
+        info["compiled"] = info["compiled"] and i["compiled"]
+        info["compile_s"] += i["compile_s"]
+    return fns, info
 
 
 def _wrap(a: np.ndarray | float) -> Any:
@@ -245,6 +307,66 @@ class _SourceStats:
     last_raw: np.ndarray | None = None
 
 
+#: while active, consecutive rejected ATTITUDE samples after which the attitude is taken from
+#: them: fused once per 50 ms tick (TickBatch), two are 0.1 s, well inside telemetry.stale_after
+#: (0.3 s) with 150 ms of link latency already spent; one alone is still refused as an outlier
+ACTIVE_ATTITUDE_REINIT = 2
+
+
+class TickBatch:
+    """The samples of one control tick that the filter fuses: what a tick-rate filter needs.
+
+    ATTITUDE arrives at 50 Hz and LOCAL_POSITION_NED too, but between two 20 Hz ticks only the
+    latest attitude adds much (ArduSub's AHRS output is already filtered) and a held DVL fix
+    repeats x, y and the velocity (only z, the pressure sensor, is new). Fusing every sample
+    costs a predict and an update each (~5 per tick); a batch keeps, in time order:
+
+    - the latest ATTITUDE;
+    - every LOCAL_POSITION_NED that shows a new fix (x, y or the velocity changed from the
+      previous message received), at the stamp of the first message showing it;
+    - the latest LOCAL_POSITION_NED after them, when it is a repeat (its z).
+
+    Pure: fed with the samples as they arrive (already accepted by the trust boundary), emptied
+    by :meth:`flush` once per tick.
+    """
+
+    def __init__(self) -> None:
+        self._att: tuple[float, np.ndarray] | None = None
+        self._fixes: list[tuple[float, np.ndarray]] = []
+        self._repeat: tuple[float, np.ndarray] | None = None
+        self._last_raw: np.ndarray | None = None
+
+    def attitude(self, t: float, vals: Any) -> None:
+        self._att = (float(t), np.asarray(vals, dtype=float).copy())
+
+    def position(self, t: float, vals: Any) -> None:
+        z = np.asarray(vals, dtype=float).copy()
+        new = self._last_raw is None or not np.array_equal(self._last_raw[[0, 1, 3, 4, 5]],
+                                                           z[[0, 1, 3, 4, 5]])
+        self._last_raw = z
+        if new:
+            self._fixes.append((float(t), z))
+            self._repeat = None
+        else:
+            self._repeat = (float(t), z)
+
+    def flush(self) -> list[tuple[float, str, np.ndarray]]:
+        """(t, "attitude" | "position", values) to fuse, in time order; the batch is emptied."""
+        out = [(t, "position", z) for t, z in self._fixes]
+        if self._repeat is not None:
+            out.append((self._repeat[0], "position", self._repeat[1]))
+        if self._att is not None:
+            out.append((self._att[0], "attitude", self._att[1]))
+        self._att, self._fixes, self._repeat = None, [], None
+        out.sort(key=lambda e: e[0])
+        return out
+
+    def fuse_into(self, kf: KalmanEstimator) -> None:
+        """Fuse :meth:`flush` into ``kf`` in time order."""
+        for t, kind, z in self.flush():
+            (kf.on_attitude if kind == "attitude" else kf.on_position)(t, z)
+
+
 @dataclass
 class KalmanEstimator:
     """The 18-state filter of the module docstring for ``vehicle``.
@@ -266,7 +388,8 @@ class KalmanEstimator:
         elif not isinstance(c, KalmanTuning):
             c = getattr(c, "kalman", None) or KalmanTuning()
         self.tuning: KalmanTuning = c
-        self._step_jac, self._step, self._meas = _functions(self.vehicle)
+        self._use(_functions(self.vehicle))
+        self.build_info: dict = {"compiled": False, "compile_s": 0.0}
         self._M = np.diag(self.vehicle.M_RB + self.vehicle.M_A)
         tc = self.tuning
         self._gate = {k: float(chi2.ppf(tc.gate_probability, n))
@@ -277,6 +400,20 @@ class KalmanEstimator:
         self._P0 = np.array([100.0] * 3 + [1.0] * 3 + [4.0] * 3 + [4.0] * 3 + [100.0] * 3 + [1.0] * 3)
         self._R_pos = np.array([tc.position_std] * 2 + [tc.depth_std] + [tc.velocity_std] * 3) ** 2
         self.reset()
+
+    # -- the model's code -----------------------------------------------------------------------
+    def _use(self, fns: dict[str, ca.Function]) -> None:
+        self._fn = {name: FastCall(fn) for name, fn in fns.items()}
+
+    def compile(self) -> dict:
+        """Use the compiled functions (compiling them on a first run, else from the disk cache;
+        interpreted without a compiler); the same numbers, about ten times faster. Call it where
+        a compile may take its time (the controller's build), not in a tick. Returns
+        {"compiled", "compile_s"}."""
+        fns, info = _compiled_functions(self.vehicle)
+        self._use(fns)
+        self.build_info = dict(info)
+        return self.build_info
 
     # -- lifecycle ---------------------------------------------------------------------------
     def reset(self) -> None:
@@ -396,73 +533,52 @@ class KalmanEstimator:
 
     def _propagate(self, s: np.ndarray, P: np.ndarray | None, t0: float, t1: float
                    ) -> tuple[np.ndarray, np.ndarray | None]:
+        fn = self._fn["kf_step" if P is None else "kf_predict"]
+        args = fn.args
         for a, b, inp in self._segments(t0, t1):
-            tau = self._mean_wrench(inp, a, b)
+            args[0][:] = s
             if P is None:
-                s = np.asarray(self._step(s, tau, b - a)).ravel()
+                args[1][:] = self._mean_wrench(inp, a, b)
+                args[2][0] = b - a
+                fn()
+                s = fn.res[0].copy()
             else:
-                sn, F = self._step_jac(s, tau, b - a)
-                s = np.asarray(sn).ravel()
-                F = np.asarray(F)
                 q = self._q(b - a, inp)
                 if inp is not None and inp.jump is not None and a == inp.t:
                     q[6:12] += inp.jump       # the change may act a little earlier or later
-                P = F @ P @ F.T + np.diag(q)
+                args[1][:] = P.ravel(order="F")
+                args[2][:] = self._mean_wrench(inp, a, b)
+                args[3][0] = b - a
+                args[4][:] = q
+                fn()
+                s = fn.res[0].copy()
+                P = fn.res[1].reshape(NS, NS, order="F").copy()
         if not np.all(np.isfinite(s)):
             raise FloatingPointError("estimator propagation diverged")
         return s, P
 
     # -- measurements ------------------------------------------------------------------------------
-    def _model(self, smp: _Sample, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(residual, H, R) of the fused rows of ``smp`` at state ``s``."""
-        if smp.kind == "attitude":
-            H = np.zeros((6, NS))
-            H[np.arange(6), _ATT] = 1.0
-            y = smp.z - s[_ATT]
-            y[:3] = _wrap(y[:3])
-            R = self._R_att
-        else:
-            hp, Hp = self._meas(s)
-            H = np.asarray(Hp)
-            y = smp.z - np.asarray(hp).ravel()
-            R = self._R_pos
-        r = smp.rows
-        return y[r], H[r], np.diag(R[r])
-
-    def _blocks(self, smp: _Sample) -> list[tuple[str, list[int]]]:
-        """Gate blocks: (name, indices into the fused rows)."""
-        rows = list(smp.rows)
-        if smp.kind == "attitude":
-            return [("angles", [0, 1, 2]), ("rates", [3, 4, 5])]
-        out = []
-        pos = [k for k, r in enumerate(rows) if r < 3]
-        vel = [k for k, r in enumerate(rows) if r >= 3]
-        if len(pos) == 3:
-            out.append(("position", pos))
-        elif len(pos) == 1:
-            out.append(("depth", pos))
-        elif pos:
-            out.append(("horizontal", pos))
-        if vel:
-            out.append(("velocity", vel))
-        return out
-
     def _update(self, smp: _Sample, s: np.ndarray, P: np.ndarray, gate: bool
                 ) -> tuple[np.ndarray, np.ndarray, str]:
-        y, H, R = self._model(smp, s)
-        S = H @ P @ H.T + R
+        """The Kalman update with ``smp`` at (s, P) (:data:`FUNCTION_NAMES`); with ``gate``, a
+        block whose NIS is above its chi-square bound refuses the whole sample: (s, P, reason)."""
+        if smp.kind == "attitude":
+            name, z, r = "kf_update_attitude", smp.z, self._R_att
+        elif smp.rows.size == 6:
+            name, z, r = "kf_update_position", smp.z, self._R_pos
+        else:
+            name, z, r = "kf_update_depth", smp.z[2:3], self._R_pos[2:3]
+        fn = self._fn[name]
+        fn.args[0][:] = s
+        fn.args[1][:] = P.ravel(order="F")
+        fn.args[2][:] = z
+        fn.args[3][:] = r
+        fn()
         if gate:
-            for name, idx in self._blocks(smp):
-                yb = y[idx]
-                Sb = S[np.ix_(idx, idx)]
-                nis = float(yb @ np.linalg.solve(Sb, yb))
-                if not nis <= self._gate[name]:
-                    return s, P, f"{smp.kind} {name} innovation"
-        K = np.linalg.solve(S, H @ P).T
-        s = s + K @ y
-        IKH = np.eye(NS) - K @ H
-        P = IKH @ P @ IKH.T + K @ R @ K.T
-        return s, 0.5 * (P + P.T), ""
+            for (block, _rows), nis in zip(_BLOCKS[name], fn.res[2]):
+                if not nis <= self._gate[block]:
+                    return s, P, f"{smp.kind} {block} innovation"
+        return fn.res[0].copy(), fn.res[1].reshape(NS, NS, order="F").copy(), ""
 
     def _init_source(self, smp: _Sample, reinit: bool = False) -> None:
         """Take a sample as it is for its source's states (first sample, or a re-initialisation)."""
@@ -514,9 +630,10 @@ class KalmanEstimator:
             src.fused += 1
             src.run = 0
             src.last_t = max(src.last_t, smp.t)
-        elif src.run >= self.tuning.reinit_after and not self.active:
-            log.warning("estimator: %d %s samples rejected in a row: re-initialised from them",
-                        src.run, smp.kind)
+        elif (src.run >= self.tuning.reinit_after and not self.active) or \
+                (self.active and smp.kind == "attitude" and src.run >= ACTIVE_ATTITUDE_REINIT):
+            log.warning("estimator: %d %s samples rejected in a row%s: re-initialised from them",
+                        src.run, smp.kind, ": the model lost the attitude" if self.active else "")
             self._init_source(smp, reinit=True)
             ok = True
         self._prune()

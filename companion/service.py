@@ -34,12 +34,13 @@ from companion.release import Release
 from companion.preflight import (GCS_SYSID_NAMES, PARAMS_TO_READ, RCIN_FUNCTION_BASE, PreflightError,
                                  PreflightIncomplete, VehicleSetup, check_vehicle)
 from companion.settings import CompanionConfig, build_reference, mode_name
-from companion.estimator import KalmanEstimator, command_delay, delay_estimate
+from companion.estimator import KalmanEstimator, TickBatch, command_delay, delay_estimate
 from companion.state import StateEstimator, StateLimits
 from companion.supervisor import Inputs, Mode, Supervisor
 from companion.thrusters import load_thrusters
 from companion.thruster_health import ThrusterHealth, replan_allocator
 from companion.topside import TopsideWatch
+from companion.vclock import unwrap_us
 from companion.verify import NOT_REPORTED, PILOT, OutputMonitor
 
 __all__ = ["Companion", "TickReport", "disarm_cause"]
@@ -85,7 +86,9 @@ class TickReport:
     pwm: np.ndarray | None = None          # eight motor PWMs sent this tick (None: nothing sent)
     result: ControlResult | None = None
     x: np.ndarray | None = None
-    x_ref: np.ndarray | None = None
+    x_ref: np.ndarray | None = None        # the reference at the time x is for (now + lookahead_s)
+    p_ref_now: np.ndarray | None = None    # the reference position at the tick's own time
+    lookahead_s: float = 0.0               # delay compensation: x and x_ref are this far ahead
     tick_ms: float = 0.0
     latency_ms: float | None = None        # telemetry read (tick start) -> override handed to the socket
     rtt_ms: float | None = None            # link round trip (TIMESYNC, median of the last few)
@@ -191,6 +194,7 @@ class Companion:
         # telemetry -> actuation delay (estimator.compensate_delay), companion.estimator
         self.kf: KalmanEstimator | None = (KalmanEstimator(self.vehicle, cfg.kalman)
                                            if cfg.state_filter == "kalman" else None)
+        self.kf_batch = TickBatch()        # the samples of this tick the filter fuses
         self._lookahead = 0.0              # s the state (and the reference) are taken ahead of now
         self._applied: np.ndarray | None = None   # the wrench delivered this tick (None: not ours)
         # a dead thruster, seen in the L1's estimate (companion.thruster_health); built at preflight
@@ -204,6 +208,8 @@ class Companion:
     # -- the controller ---------------------------------------------------------------------
     def _make_controller(self) -> TrackingController:
         Allocator(self.thrusters)    # its compiled bounded solve, into the cache before any link opens
+        if self.kf is not None:      # the filter's compiled model, likewise
+            self.kf.compile()
         # the reference is placed at engage time; this one only sizes the controller
         return TrackingController(self.vehicle, self.controller_cfg,
                                   build_reference(self.cfg, np.zeros(3)), use_l1=self.cfg.use_l1,
@@ -313,22 +319,33 @@ class Companion:
                         self.estimator.pos.rate(now), self.cfg.position_hz)
         self._request_rates()
 
+    def _report_time(self, vehicle_s: float) -> float | None:
+        """When the vehicle measured an output report, on the companion's clock (None: no
+        offset yet or no ATTITUDE stamp to unwrap against). The output check clamps it to the
+        arrival, so a forged stamp can only make a report count as older."""
+        if not math.isfinite(vehicle_s) or self.estimator.att.last_boot_ms < 0:
+            return None
+        at = self.estimator.clock.to_local(vehicle_s)
+        return at if math.isfinite(at) else None
+
     def _handle(self, msg: Any, now: float) -> None:
         t = msg.get_type()
         if t == "ATTITUDE":
             vals = (msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
             if self.estimator.on_attitude(now, int(msg.time_boot_ms), *vals) and self.kf is not None:
-                self.kf.on_attitude(self.estimator.clock.to_local(msg.time_boot_ms / 1e3), vals)
+                self.kf_batch.attitude(self.estimator.clock.to_local(msg.time_boot_ms / 1e3), vals)
         elif t == "LOCAL_POSITION_NED":
             vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
             if self.estimator.on_position(now, int(msg.time_boot_ms), *vals) and self.kf is not None:
-                self.kf.on_position(self.estimator.clock.to_local(msg.time_boot_ms / 1e3), vals)
+                self.kf_batch.position(self.estimator.clock.to_local(msg.time_boot_ms / 1e3), vals)
         elif t == "SERVO_OUTPUT_RAW":
+            at = self._report_time(unwrap_us(int(msg.time_usec), self.estimator.att.last_boot_ms / 1e3))
             self.monitor.on_servo_output(now, [int(getattr(msg, f"servo{i}_raw", 0) or 0)
-                                               for i in range(1, 17)])
+                                               for i in range(1, 17)], at)
         elif t == "RC_CHANNELS":
             self.monitor.on_rc_channels(now, [int(getattr(msg, f"chan{i}_raw", 0) or 0)
-                                              for i in range(1, 19)])
+                                              for i in range(1, 19)],
+                                        self._report_time(int(msg.time_boot_ms) / 1e3))
         elif t == "HEARTBEAT" and msg.get_srcComponent() == self.cfg.target_component:
             self.armed_watch.on_heartbeat(now, msg.base_mode)
         elif t == "COMMAND_ACK":
@@ -715,6 +732,8 @@ class Companion:
         """The 12-state the tick works on: the gated samples, or the Kalman filter's estimate,
         predicted ``_lookahead`` s ahead with the applied wrenches when compensating the delay."""
         self._lookahead = 0.0
+        if self.kf is not None:
+            self.kf_batch.fuse_into(self.kf)
         if self.kf is None or not self.kf.ready:
             return self.estimator.state()
         self.kf.active = self.estimator.active
@@ -851,6 +870,8 @@ class Companion:
                 return self._fail(now, x, report, f"mission refused: {exc}")
         t = now - self._t0
         report.x_ref = self.reference.state(t + self._lookahead)[0]
+        report.p_ref_now = self.reference.state(t)[0][:3] if self._lookahead else report.x_ref[:3]
+        report.lookahead_s = self._lookahead
         try:
             result = self.controller.step(t + self._lookahead, x)
         except Exception as exc:  # any controller exception is a solver failure: fail safe

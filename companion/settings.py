@@ -68,7 +68,7 @@ class CompanionConfig:
     max_override_time: float = 1.0       # s: preflight refuses a longer RC_OVERRIDE_TIME
     stall_after: float = 0.25            # s between two ticks while ACTIVE = the companion stalled
     output_latency: float = 0.25         # s: command -> vehicle -> report, for the output check
-    max_rtt: float = 0.25                # s: link round trip (TIMESYNC) above which the companion releases
+    max_rtt: float = 0.4                 # s: link round trip (TIMESYNC) above which the companion releases
     state_filter: str = "none"           # estimator.filter: none (the gated samples) | kalman (companion.estimator)
     compensate_delay: bool = False       # estimator.compensate_delay: predict over the telemetry -> actuation delay
     kalman: object = field(repr=False, compare=False, default=None)   # estimator.kalman tuning (KalmanTuning)
@@ -125,7 +125,7 @@ _FIELDS: dict[str, tuple[str, str, object]] = {
     "reconnect_period": ("link", "reconnect_period", lambda s, k: s.number(k, 0.1, 60.0, 2.0)),
     "signing_key": ("link", "signing_key", _signing_key),
     "topside": ("link", "topside", lambda s, k: s.choice(k, TOPSIDE_MODES, "required")),
-    "max_rtt": ("link", "max_rtt", lambda s, k: s.number(k, 0.01, 5.0, 0.25)),
+    "max_rtt": ("link", "max_rtt", lambda s, k: s.number(k, 0.01, 5.0, 0.4)),
     "attitude_hz": ("telemetry", "attitude_hz", lambda s, k: s.number(k, 1.0, 100.0, 50.0)),
     "position_hz": ("telemetry", "position_hz", lambda s, k: s.number(k, 1.0, 100.0, 50.0)),
     "servo_hz": ("telemetry", "servo_hz", lambda s, k: s.number(k, 0.0, 50.0, 10.0)),

@@ -39,7 +39,25 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-__all__ = ["VehicleClock"]
+__all__ = ["VehicleClock", "unwrap_us"]
+
+_US_WRAP = 2**32   #: a uint32 microsecond stamp (SERVO_OUTPUT_RAW.time_usec) wraps after ~71.6 min
+
+
+def unwrap_us(stamp_us: int, ref_s: float) -> float:
+    """Vehicle seconds of a uint32 microsecond stamp, on the wrap nearest ``ref_s``.
+
+    ArduPilot stamps SERVO_OUTPUT_RAW with ``AP_HAL::micros()`` cast to 32 bits, which wraps every
+    2^32 us (~71.6 min); ``ref_s`` is a vehicle time known from a stamp that does not wrap as
+    soon (``time_boot_ms``, e.g. the last ATTITUDE's). Returns ``k * 2^32 us + stamp_us`` in s
+    with the integer ``k >= 0`` putting it closest to ``ref_s``; NaN when ``ref_s`` is not finite.
+    """
+    if not math.isfinite(ref_s):
+        return math.nan
+    wrap_s = _US_WRAP * 1e-6
+    stamp_s = (int(stamp_us) % _US_WRAP) * 1e-6
+    k = max(0, round((float(ref_s) - stamp_s) / wrap_s))
+    return k * wrap_s + stamp_s
 
 
 @dataclass

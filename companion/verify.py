@@ -209,11 +209,27 @@ class OutputMonitor:
                             who="another GCS (the companion sets no parameter while engaged)",
                             channel=self._channel_of_motor(motor), at=now))
 
-    def on_servo_output(self, now: float, outputs: Sequence[int]) -> None:
-        """SERVO_OUTPUT_RAW servo1..16_raw as received."""
+    def _measured(self, now: float, at: float | None) -> float | None:
+        """The time a report describes (``at``, the vehicle's stamp on the companion's clock,
+        never after its arrival ``now``); None for a report measured before :meth:`arm` (it shows
+        the outputs as they were before engage: on a slow link it may arrive after the engage
+        was confirmed, e.g. when parameter answers overtake streamed telemetry)."""
+        t = now if at is None or not math.isfinite(at) else min(float(at), now)
+        if t < self._armed_at - 1e-9:
+            return None
+        self._last_evidence = now
+        return t
+
+    def on_servo_output(self, now: float, outputs: Sequence[int], at: float | None = None) -> None:
+        """SERVO_OUTPUT_RAW servo1..16_raw as received at ``now``; ``at``: when the vehicle
+        measured them (its stamp mapped to the companion's clock; None: unknown, taken as
+        ``now``). The outputs are judged against the commands as of ``at``."""
         if not self.armed:
             return
-        self._last_evidence = now
+        t = self._measured(now, at)
+        if t is None:
+            return
+        now = t
         for motor, servo in self.servo_of_motor.items():
             if servo > len(outputs):
                 continue
@@ -229,11 +245,14 @@ class OutputMonitor:
                                            f"mixer mode{self._function_note(servo)}"), None)
                 self._observe(now, ("out", motor), res)
 
-    def on_rc_channels(self, now: float, chans: Sequence[int]) -> None:
-        """RC_CHANNELS chan1..18_raw as received."""
+    def on_rc_channels(self, now: float, chans: Sequence[int], at: float | None = None) -> None:
+        """RC_CHANNELS chan1..18_raw as received at ``now``; ``at`` as for :meth:`on_servo_output`."""
         if not self.armed:
             return
-        self._last_evidence = now
+        t = self._measured(now, at)
+        if t is None:
+            return
+        now = t
         if self.mode == "passthrough":
             sticks = stick_input(chans, self.deadband, self.neutral)
             if sticks:

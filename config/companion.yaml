@@ -11,8 +11,10 @@ link:
                                 # lost heartbeat is not a loss (a dead link is caught by stale_after first)
   reconnect_period: 2.0         # s between reconnect attempts
   signing_key: null             # MAVLink 2 signing key file (mode 600), e.g. /etc/rov-companion/signing.key; null = off
-  max_rtt: 0.25                 # s: round trip measured with TIMESYNC (median of the last 9) above which the
-                                # companion releases ("link latency") and refuses to engage: commands land late
+  max_rtt: 0.4                  # s: round trip measured with TIMESYNC (median of the last 9) above which the
+                                # companion releases ("link latency") and refuses to engage: commands land late.
+                                # rov-bench latency: stable with the filter and compensation up to 150 ms each
+                                # way (a 350 ms round trip as measured: + one 50 ms tick), not at 200 ms
   topside: required             # required: engage only while the topside GCS (another component of system 255,
                                 # e.g. QGroundControl 255/190) is heard; a topside lost for FS_GCS_TIMEOUT releases and
                                 # the companion goes quiet so that ArduSub's GCS failsafe acts [4.4].

@@ -12,8 +12,10 @@ import pytest
 
 from companion.config import ConfigError, read_yaml, resolve
 from companion.estimator import (
+    ACTIVE_ATTITUDE_REINIT,
     KalmanEstimator,
     KalmanTuning,
+    TickBatch,
     command_delay,
     delay_estimate,
     parse_tuning,
@@ -290,6 +292,28 @@ def test_the_gate_rejects_a_teleport_and_a_forged_velocity(vehicle, run):
     assert kf.state(kf.t)[0] == pytest.approx(good[0] + 5.04, abs=0.05)
 
 
+def test_while_engaged_a_run_of_attitude_samples_the_model_misses_re_initialises_the_attitude(vehicle, run):
+    """rov-bench latency at 150 ms each way: the vehicle yawed at 0.6 rad/s that the model did not
+    predict; the filter refused every ATTITUDE sample, the attitude went stale and the companion
+    released. The AHRS is the better witness: after ``ACTIVE_ATTITUDE_REINIT`` rejections in a row the
+    attitude is taken from the samples (a single outlier is still refused)."""
+    kf = _settled(vehicle, run)
+    kf.active = True
+    t = kf.t + 0.02
+    x = kf.state(t)
+    att = np.r_[x[3:5], x[5], x[9:11], x[11]]
+    outlier = att + np.r_[0, 0, 0, 0, 0, 0.6]
+    assert not kf.on_attitude(t, outlier)                     # one outlier: refused
+    assert kf.on_attitude(t + 0.02, att)                      # and the run ends
+    n = ACTIVE_ATTITUDE_REINIT
+    fused = [kf.on_attitude(t + 0.04 + 0.02 * i, att + np.r_[0, 0, 0.6 * 0.02 * i, 0, 0, 0.6])
+             for i in range(n + 1)]
+    assert fused == [False] * (n - 1) + [True, True]       # the n-th re-initialises from itself
+    last = t + 0.04 + 0.02 * n
+    assert kf.state(last)[11] == pytest.approx(att[5] + 0.6, abs=0.02)    # it follows the AHRS
+    assert sum(v for k, v in kf.reasons.items() if k.startswith("attitude")) >= n
+
+
 # -- consistency ------------------------------------------------------------------------------------
 def test_nees_is_consistent_on_a_run_that_matches_the_process_model(vehicle):
     """Truth driven by the filter's own process model (white accelerations, random-walk
@@ -450,3 +474,39 @@ def test_the_service_flies_realistic_sensors_better_with_the_filter():
     raw = _fly("none")
     kf = _fly("kalman")
     assert kf < 0.8 * raw, (kf, raw)
+
+
+# -- compiled code and the tick batch ---------------------------------------------------------------
+def test_the_compiled_filter_gives_the_interpreted_numbers(vehicle, run):
+    """KalmanEstimator.compile swaps in the same functions as C (the service does it in the
+    controller's build): the same run, the same estimate to rounding."""
+    a, b = KalmanEstimator(vehicle), KalmanEstimator(vehicle)
+    info = b.compile()
+    assert set(info) == {"compiled", "compile_s"}
+    short = Run(run.times, run.truth, [tk for tk in run.ticks if tk[0] <= 3.0],
+                [s for s in run.samples if s[0] <= 3.0])
+    fly(a, short, cmd_latency=0.03)
+    fly(b, short, cmd_latency=0.03)
+    assert (a.att.fused, a.pos.fused) == (b.att.fused, b.pos.fused) and a.reasons == b.reasons
+    assert np.allclose(a.state(a.t + 0.1), b.state(b.t + 0.1), atol=1e-9)
+    assert np.allclose(a.covariance(), b.covariance(), atol=1e-9)
+
+
+def test_tick_batch_keeps_the_latest_attitude_every_new_fix_and_the_latest_repeat():
+    batch = TickBatch()
+    fix1 = np.array([1.0, 2.0, 3.0, 0.1, 0.2, 0.0])
+    batch.position(0.00, fix1)
+    batch.attitude(0.01, np.zeros(6))
+    batch.position(0.02, fix1 + np.r_[0, 0, 0.01, 0, 0, 0])       # a repeat (only z new)
+    batch.attitude(0.03, np.ones(6))
+    fix2 = fix1 + np.r_[0.05, 0, 0.02, 0, 0, 0]
+    batch.position(0.04, fix2)                                     # a new fix
+    batch.position(0.06, fix2 + np.r_[0, 0, 0.01, 0, 0, 0])        # its repeat
+    batch.position(0.08, fix2 + np.r_[0, 0, 0.02, 0, 0, 0])        # the latest repeat
+    out = batch.flush()
+    assert [(t, k) for t, k, _ in out] == [(0.00, "position"), (0.03, "attitude"),
+                                           (0.04, "position"), (0.08, "position")]
+    assert np.array_equal(out[1][2], np.ones(6)) and out[3][2][2] == pytest.approx(3.04)
+    assert batch.flush() == []
+    batch.position(0.10, fix2)                                     # still the same fix: a repeat
+    assert [(t, k) for t, k, _ in batch.flush()] == [(0.10, "position")]

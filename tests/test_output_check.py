@@ -108,15 +108,15 @@ def test_a_slow_link_releases_and_refuses_to_engage():
         rep = f.step()
         assert rep.rtt_ms is not None and rep.rtt_ms <= 2 * f.period * 1e3 + 1   # lockstep: a tick
         link = f.companion.link
-        link._rtts.extend([0.3] * 9)                  # as TIMESYNC reports with 150 ms each way
+        link._rtts.extend([0.5] * 9)                  # as TIMESYNC reports with 225 ms each way
         rep = f.step()
         assert rep.mode is not Mode.ACTIVE and f.companion.supervisor.release_cause == "link latency"
-        assert rep.rtt_ms == 300.0
+        assert rep.rtt_ms == 500.0
         f.run_until(lambda r: r.mode is Mode.FAILSAFE, 5.0)
         f.gcs.set_mode(0)                             # the pilot clears the failsafe (STABILIZE)
         f.run_until(lambda r: r.mode is Mode.STANDBY, 2.0)
-        link._rtts.extend([0.3] * 9)
+        link._rtts.extend([0.5] * 9)
         f.gcs.set_mode(GUIDED)
         f.step(int(1.5 / f.period))                  # the heartbeat shows GUIDED within 1 s
         assert f.companion.supervisor.mode is Mode.STANDBY
-        assert "link round trip 300 ms > link.max_rtt 250 ms" in f.companion.supervisor._refused
+        assert "link round trip 500 ms > link.max_rtt 400 ms" in f.companion.supervisor._refused

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.vclock import VehicleClock
+from companion.vclock import VehicleClock, unwrap_us
 
 OFF = 1234.5    # companion time when the vehicle booted
 
@@ -129,3 +129,14 @@ def test_a_vehicle_clock_that_slips_is_followed_with_timesync_not_without():
             assert age == pytest.approx(latency, abs=0.015)
         else:
             assert age > slip - 0.02                  # still judged old: safe, slow to forgive
+
+
+def test_unwrap_us_follows_the_32_bit_microsecond_wrap():
+    """SERVO_OUTPUT_RAW.time_usec is micros() cast to 32 bits: it wraps every 4294.967296 s."""
+    wrap = 2**32 * 1e-6
+    assert unwrap_us(1_500_000, 1.52) == pytest.approx(1.5)
+    assert unwrap_us(1_000, wrap + 0.01) == pytest.approx(wrap + 0.001)        # just after a wrap
+    assert unwrap_us(2**32 - 10_000, wrap + 0.01) == pytest.approx(wrap - 0.01)  # just before it
+    assert unwrap_us(5_000_000, 3 * wrap + 5.2) == pytest.approx(3 * wrap + 5.0)
+    assert unwrap_us(2**32 + 7, 0.0) == pytest.approx(7e-6)                    # out of range: mod
+    assert math.isnan(unwrap_us(1, math.nan))

@@ -372,6 +372,43 @@ def test_nothing_before_arm_and_after_disarm():
     assert mon.verdict(5.5) is None
 
 
+def test_a_report_measured_before_engage_is_not_judged_even_if_it_arrives_after():
+    """On a slow link a SERVO_OUTPUT_RAW measured while ArduSub's mixer still drove the motors
+    (1515 us, never ours) can arrive after the engage was confirmed (parameter answers overtake
+    streamed telemetry in the emulator; rov-bench latency at 100 ms each way released on it as a
+    "foreign override"). Judged by its measurement time it shows nothing; the same report
+    measured after arm is a finding at once."""
+    mon = OutputMonitor(latency=0.25)
+    mon.arm(SERVOS, PASSTHROUGH, "passthrough", now=10.0)
+    mon.commanded(10.0, {ch: 1256 for ch in CH})
+    mixer = [1515] * 8 + [0] * 8
+    mon.on_servo_output(10.15, mixer, at=9.93)           # measured 70 ms before arm
+    mon.on_rc_channels(10.16, [1500] * 8 + [1515] * 8, at=9.95)
+    assert mon.verdict(10.2) is None
+    mon.on_servo_output(10.25, mixer, at=10.05)          # measured after: a value never sent
+    f = mon.verdict(10.25)
+    assert f is not None and f.cause == FOREIGN and f.at == pytest.approx(10.05)
+
+
+def test_reports_are_judged_at_their_measurement_time_and_a_stamp_cannot_be_in_the_future():
+    """A command that reached the vehicle late is not a mismatch in a report measured before it:
+    with 150 ms each way, a report measured at 10.5 shows the command in force at the vehicle
+    then. A stamp after the arrival is clamped to the arrival (a forged stamp cannot make a
+    report judged against commands not yet sent)."""
+    mon = OutputMonitor(telemetry_hz=20.0, latency=0.05, persist=0.01)
+    mon.arm(SERVOS, PASSTHROUGH, "passthrough", now=9.0)
+    for k in range(30):                                   # a new command each 50 ms tick
+        mon.commanded(9.0 + 0.05 * k, {ch: 1300 + 10 * k for ch in CH})
+    old = [1300 + 10 * 16] * 8 + [0] * 8                  # the command of t = 9.8
+    mon.on_servo_output(10.3, old, at=9.85)               # measured 0.45 s before it arrived
+    mon.on_servo_output(10.35, old, at=9.87)
+    assert mon.verdict(10.35) is None
+    mon.on_servo_output(10.4, old, at=99.0)               # stamped in the future: taken as 10.4
+    mon.on_servo_output(10.45, old, at=99.0)
+    f = mon.verdict(10.45)
+    assert f is not None and f.cause == NOT_ARRIVING
+
+
 def test_parameters_are_validated():
     with pytest.raises(ValueError):
         OutputMonitor(telemetry_hz=0)

@@ -280,7 +280,9 @@ def run_cell(spec: CellSpec) -> dict[str, Any]:
             if rep.mode is Mode.ACTIVE and rep.x_ref is not None and rep.x is not None:
                 active_ticks += 1
                 budget_cut += rep.result is not None and rep.result.status == "time budget"
-                true_err.append(float(np.linalg.norm(snap.x[:3] - rep.x_ref[:3])))
+                # the truth now against the reference now (x_ref is for now + the lookahead)
+                p_ref = rep.p_ref_now if rep.p_ref_now is not None else rep.x_ref[:3]
+                true_err.append(float(np.linalg.norm(snap.x[:3] - p_ref)))
                 est_err.append(float(np.linalg.norm(rep.x[:3] - rep.x_ref[:3])))
                 if rep.telemetry_age_ms is not None:
                     ages.append(float(rep.telemetry_age_ms))

@@ -119,6 +119,51 @@ def _time_l1(cfg: ControllerConfig, vehicle, states: np.ndarray, taus: np.ndarra
     return out
 
 
+#: telemetry the estimator is fed per control tick in :func:`_time_estimator` (the companion's
+#: requested stream rates, config/companion.yaml; DVL fixes at the realistic profile's 5 Hz)
+ESTIMATOR_STREAM_HZ, ESTIMATOR_FIX_HZ, ESTIMATOR_LOOKAHEAD_S = 50.0, 5.0, 0.1
+
+
+def _time_estimator(vehicle, t: np.ndarray, states: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """What the Kalman filter and the delay compensation add to one control tick (ms each).
+
+    Replays a closed-loop run as the companion would see it: ATTITUDE and LOCAL_POSITION_NED at
+    :data:`ESTIMATOR_STREAM_HZ` (states linearly interpolated between the ticks; x, y and the
+    velocity change only at :data:`ESTIMATOR_FIX_HZ`, held in between like a DVL's fixes),
+    batched per tick and fused as the service does (:class:`companion.estimator.TickBatch`), the
+    tick's wrench (``on_wrench``) and the compensated state ``state(now + lookahead)``. Each
+    tick's figure is the wall time of everything the tick does with the filter."""
+    from companion.estimator import KalmanEstimator, TickBatch
+    from companion.model import Rzyx
+
+    batch = TickBatch()
+    kf = KalmanEstimator(vehicle)
+    kf.compile()
+    kf.active = True
+    out = np.empty(len(taus))
+    ts = 1.0 / ESTIMATOR_STREAM_HZ
+    fix_every = max(1, round(ESTIMATOR_STREAM_HZ / ESTIMATOR_FIX_HZ))
+    k = 0
+    fix = None
+    for i, tau in enumerate(taus):
+        t0 = time.perf_counter()
+        while k * ts <= t[i] + 1e-9:
+            s = k * ts
+            j = min(int(np.searchsorted(t, s, side="right")) - 1, len(t) - 2)
+            w = (s - t[j]) / (t[j + 1] - t[j])
+            x = (1 - w) * states[j] + w * states[j + 1]
+            batch.attitude(s, x[[3, 4, 5, 9, 10, 11]])
+            if fix is None or k % fix_every == 0:
+                fix = np.r_[x[0:2], 0.0, Rzyx(*x[3:6]) @ x[6:9]]
+            batch.position(s, np.r_[fix[0:2], x[2], fix[3:6]])
+            k += 1
+        batch.fuse_into(kf)                 # as the service: the tick's samples (TickBatch)
+        kf.on_wrench(t[i], tau)
+        kf.state(t[i] + ESTIMATOR_LOOKAHEAD_S)
+        out[i] = (time.perf_counter() - t0) * 1e3
+    return out
+
+
 def _rss_probe(args: tuple) -> float:
     """In a fresh process: build and run the companion's controller only; peak RSS in MB."""
     preset, traj, duration = args
@@ -279,6 +324,9 @@ def run(args: argparse.Namespace) -> int:
                        "fallbacks": th.metrics["solver_failures"]})
         print(f"  thrusters_step: closed loop done in {time.perf_counter() - t0:.0f} s", flush=True)
     setups.append({"name": "l1", "N": n.N, "dt": base.control_dt, **_stats(l1_ms),
+                   "mean_error_m": fast.metrics["mean_error_m"], "fallbacks": 0})
+    est_ms = _time_estimator(veh, fast.t, fast.x, fast.tau)
+    setups.append({"name": "estimator", "N": n.N, "dt": base.control_dt, **_stats(est_ms),
                    "mean_error_m": fast.metrics["mean_error_m"], "fallbacks": 0})
     if alloc is not None:
         setups.append({"name": "allocation", "N": n.N, "dt": base.control_dt,

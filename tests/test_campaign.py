@@ -44,7 +44,9 @@ def _rows(out: Path) -> list[dict]:
 
 
 def _strip(rows: list[dict]) -> list[dict]:
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+    """The rows without TIMING, NaN as "nan" (NaN != NaN would fail an equal comparison)."""
+    return [{k: "nan" if isinstance(v, float) and math.isnan(v) else v
+             for k, v in r.items() if k not in TIMING} for r in rows]
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +76,12 @@ def test_same_rows_with_one_and_two_workers(tiny: Path, one_worker: list[dict]) 
     assert set(s["controllers"]) == {"nmpc", "l1_nmpc"}
     assert set(s["controllers"]["nmpc"]["mean_error_m"]) == {"p50", "p95", "p99", "max"}
     assert "--only" in s["worst_runs"][0]["command"]
+    # what failed means is written down, and the reasons add up
+    assert "failed = diverged" in s["failure_definition"] and "1 m" in s["failure_definition"]
+    for name, c in s["controllers"].items():
+        mine = [r for r in two if r["controller"] == name]
+        assert sum(c["released_by"].values()) == sum(r["released"] for r in mine)
+        assert c["failed_runs"] == sum(r["diverged"] or r["released"] for r in mine)
     assert (out / "error_cdf.png").stat().st_size > 0 and (out / "failure_by_axis.png").exists()
     # the runs differ (the draws reach the simulation) and pairs share their draws
     assert len({r["mean_error_m"] for r in two}) == 4
@@ -185,3 +193,112 @@ def test_missing_extra_says_how_to_install(monkeypatch, capsys, tiny: Path) -> N
 def test_campaign_files_ship_valid() -> None:
     q, f = load_campaign("campaigns/quick.yaml"), load_campaign("campaigns/full.yaml")
     assert 40 <= q.runs <= 60 and f.runs >= 1000
+
+
+KILLED = """\
+name: killed
+master_seed: 5
+duration_s: 3
+seeds: 6
+controllers: [nmpc, l1_nmpc]
+presets: [realtime]
+transient_s: 1
+axes:
+  current_speed_m_s: {uniform: [0.0, 0.6]}
+  current_direction_deg: {uniform: [0, 360]}
+  model_error: {uniform: [0.0, 0.3]}
+"""
+
+
+def test_a_killed_campaign_resumes_without_redoing_or_losing_runs(tmp_path: Path) -> None:
+    """``rov-bench campaign`` in its own process group, SIGKILLed (client, nanny and worker at
+    once) once some but not all of its 12 runs are on disk: every file left is a whole row,
+    ``--resume`` keeps those files untouched (same bytes, same inode, same mtime), runs only the
+    others, and the result equals an uninterrupted run of the same file."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    import pyarrow.parquet as pq
+
+    from sitl.campaign.store import RunStore
+
+    f = tmp_path / "killed.yaml"
+    f.write_text(KILLED)
+    runs = load_campaign(f).runs
+    assert runs == 12
+    out = tmp_path / "out"
+    store = RunStore(out)
+    cmd = [sys.executable, "-m", "sitl.bench.cli", "campaign", str(f), "--workers", "1",
+           "--out", str(out), "--no-figures"]
+    log = (tmp_path / "killed.log").open("w")
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120.0
+        while len(store.done_indexes()) < 3:                  # poll the store, bounded
+            assert proc.poll() is None, (tmp_path / "killed.log").read_text()
+            assert time.monotonic() < deadline, "no 3 runs written within 120 s"
+            time.sleep(0.02)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)                  # the group this test started
+        proc.wait(timeout=30)
+        log.close()
+    assert proc.returncode == -signal.SIGKILL
+    done = store.done_indexes()
+    assert 3 <= len(done) < runs, f"{len(done)} runs done when killed: the kill came too late"
+    assert not (out / "runs.parquet").exists()
+    before = {}
+    for p in store.runs_dir.glob("run-*.parquet"):          # whole files only, each one row
+        assert pq.read_table(p).num_rows == 1
+        st = p.stat()
+        before[p.name] = (p.read_bytes(), st.st_ino, st.st_mtime_ns)
+    assert len(before) == len(done)
+
+    assert cli.main(["campaign", str(f), "--workers", "1", "--out", str(out), "--resume",
+                     "--no-figures"]) == 0
+    for name, (data, ino, mtime) in before.items():         # not rewritten, not recomputed
+        p = store.runs_dir / name
+        assert (p.read_bytes(), p.stat().st_ino, p.stat().st_mtime_ns) == (data, ino, mtime)
+    rows = _rows(out)
+    assert [r["index"] for r in rows] == list(range(runs))  # each exactly once
+    assert json.loads((out / "summary.json").read_text())["resumed_runs"] == len(done)
+
+    whole = tmp_path / "whole"
+    assert cli.main(["campaign", str(f), "--workers", "1", "--out", str(whole),
+                     "--no-figures"]) == 0
+    assert _strip(rows) == _strip(_rows(whole))
+
+
+def test_release_rules_default_to_the_companions() -> None:
+    from companion.settings import load_companion_config
+    from sitl.campaign.spec import MAX_FAILED_SOLVES, MAX_TILT_RAD
+
+    cfg = load_companion_config()
+    assert (cfg.max_failed_solves, cfg.max_tilt) == (MAX_FAILED_SOLVES, MAX_TILT_RAD)
+    c = load_campaign("campaigns/full.yaml")
+    assert (c.max_failed_solves, c.max_tilt_rad) == (MAX_FAILED_SOLVES, MAX_TILT_RAD)
+
+
+def test_release_reason_is_the_first_rule_broken_after_the_transient() -> None:
+    """A dead vertical thruster tilts the vehicle within the first tenth of a second; the error
+    rule alone fires at the first judged sample; before transient_s nothing is judged."""
+    from sitl.campaign.sim import fly
+
+    c = load_campaign("campaigns/quick.yaml")
+    s = dataclasses.replace(run_spec(c, 0), sensors="ideal", failed_thruster=5, delay_s=0.0,
+                            model_error=0.0, model_factors=(1.0,) * 22, current_speed_m_s=0.0,
+                            heading_deg=math.nan, duration_s=1.0, transient_s=0.0,
+                            release_error_m=100.0, max_tilt_rad=0.05)
+    tilt = fly(s)
+    assert tilt["tilt_max_rad"] > 0.05
+    assert (tilt["failed"], tilt["released"], tilt["diverged"]) == (True, True, False)
+    assert tilt["release_reason"] == "tilt" and 0.0 < tilt["release_t_s"] < 0.5
+    error = fly(dataclasses.replace(s, max_tilt_rad=1.5, release_error_m=0.001, transient_s=0.5))
+    assert (error["release_reason"], error["release_t_s"], error["failed"]) == ("error", 0.5, True)
+    both = fly(dataclasses.replace(s, release_error_m=0.001, transient_s=0.5))
+    # both rules broken at the first judged sample: the companion's own rule is named
+    assert (both["release_reason"], both["release_t_s"]) == ("tilt", 0.5)
+    judged_never = fly(dataclasses.replace(s, release_error_m=0.001, transient_s=1.5))
+    assert (judged_never["failed"], judged_never["release_reason"]) == (False, "")
+    assert math.isnan(judged_never["release_t_s"])

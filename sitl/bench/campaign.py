@@ -139,6 +139,16 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _verdict(r: dict) -> str:
+    """ok, or FAILED with why (diverged, released by what and when)."""
+    if not r["failed"]:
+        return "ok"
+    why = ["diverged"] if r["diverged"] else []
+    if r["released"]:
+        why.append(f"released: {r['release_reason']} at {r['release_t_s']:.2f} s")
+    return f"FAILED ({', '.join(why)})"
+
+
 def _json(x):
     return None if x != x else str(x)
 
@@ -151,7 +161,7 @@ def _run_only(args, camp, indexes: list[int], out: Path) -> int:
         print(f"#{r['index']} {r['controller']} ({r['preset']}): mean {r['mean_error_m']:.4f} m, "
               f"p95 {r['p95_error_m']:.4f} m, max after transient "
               f"{r['max_error_after_transient_m']:.4f} m, "
-              f"{'FAILED' if r['failed'] else 'ok'}, solver failures {r['solver_failures']}, "
+              f"{_verdict(r)}, solver failures {r['solver_failures']}, "
               f"saturated {r['saturation_s']:.2f} s | {r['trajectory']} {r['sensors']} thruster "
               f"{r['failed_thruster'] or 'none'} delay {r['delay_s']:g} s current "
               f"{r['current_speed_m_s']:.3f} m/s to {r['current_direction_deg']:.1f} deg, "

@@ -7,9 +7,20 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["summary", "table", "figures", "axis_bins", "BINS"]
+__all__ = ["summary", "table", "figures", "axis_bins", "failure_definition", "BINS"]
 
 BINS = 4        # numeric random axes: failure rate in this many equal-width bins
+RELEASE_REASONS = ("solves", "tilt", "error")   # sitl.campaign.sim.RELEASE_REASONS (no CasADi here)
+
+
+def failure_definition(campaign: dict) -> str:
+    """What ``failed`` means in this campaign, in one sentence (summary.json and the table)."""
+    return (f"failed = diverged (non-finite state) or released after the first "
+            f"{campaign['transient_s']:g} s (the start from the offset pose is not judged), at "
+            f"the first of: solves (more than {campaign['max_failed_solves']} failed solves in a "
+            f"row, or one with no plan left: the companion's rule), tilt (roll or pitch beyond "
+            f"{campaign['max_tilt_rad']:g} rad: the companion's limit), error (position error "
+            f"beyond {campaign['release_error_m']:g} m: the pilot takes over)")
 QUANTILES = {"p50": 50, "p95": 95, "p99": 99}
 
 
@@ -55,8 +66,9 @@ def varying_axes(campaign: dict) -> list[dict]:
 
 def summary(rows: list[dict], campaign: dict, *, workers: int, wall_s: float,
             command: str, worst: int = 10) -> dict:
-    """summary.json: runs, workers, wall_s, failed_runs, per controller (and preset) mean_error_m
-    quantiles p50/p95/p99/max and failure rate, failure rate per axis value, the worst runs with
+    """summary.json: runs, workers, wall_s, failed_runs, failure_definition (what failed means),
+    per controller (and preset) mean_error_m quantiles p50/p95/p99/max, failure rate, diverged
+    runs and released runs by reason, failure rate per axis value, the worst runs with
     the command that reproduces each alone."""
     ctrl: dict[str, dict] = {}
     for key in sorted({(r["preset"], r["controller"]) for r in rows}):
@@ -65,6 +77,8 @@ def summary(rows: list[dict], campaign: dict, *, workers: int, wall_s: float,
         ctrl[name] = {"runs": len(sel), "failed_runs": sum(r["failed"] for r in sel),
                       "failure_rate": sum(r["failed"] for r in sel) / len(sel),
                       "diverged_runs": sum(r["diverged"] for r in sel),
+                      "released_by": {k: sum(r["release_reason"] == k for r in sel)
+                                      for k in RELEASE_REASONS},
                       "solver_failures": sum(r["solver_failures"] for r in sel),
                       "mean_error_m": _q([r["mean_error_m"] for r in sel]),
                       "max_error_after_transient_m": _q([r["max_error_after_transient_m"]
@@ -82,13 +96,15 @@ def summary(rows: list[dict], campaign: dict, *, workers: int, wall_s: float,
     order = sorted(rows, key=lambda r: (-_key(r["max_error_after_transient_m"]),
                                         -_key(r["mean_error_m"])))
     worst_runs = [{**{k: r[k] for k in ("index", "controller", "preset", "mean_error_m",
-                                        "max_error_after_transient_m", "failed", "trajectory",
+                                        "max_error_after_transient_m", "failed",
+                                        "release_reason", "release_t_s", "trajectory",
                                         "sensors", "failed_thruster", "delay_s",
                                         "current_speed_m_s", "current_direction_deg",
                                         "model_error", "heading_deg")},
                    "command": f"{command} --only {r['index']}"} for r in order[:worst]]
     return {"campaign": campaign["name"], "runs": len(rows), "workers": workers,
             "wall_s": wall_s, "failed_runs": sum(r["failed"] for r in rows),
+            "failure_definition": failure_definition(campaign),
             "controllers": ctrl, "failure_rate_by_axis": per_axis, "worst_runs": worst_runs}
 
 
@@ -108,12 +124,16 @@ def table(s: dict) -> str:
     the worst runs with their commands."""
     lines = [f"campaign {s['campaign']}: {s['runs']} runs, {s['failed_runs']} failed, "
              f"{s['workers']} workers, {s['wall_s']:.0f} s",
+             s["failure_definition"],
              f"{'controller':18s} {'runs':>5s} {'failed':>7s} {'mean error p50':>15s} "
-             f"{'p95':>7s} {'p99':>7s} {'max':>7s}  (m)"]
+             f"{'p95':>7s} {'p99':>7s} {'max':>7s}  (m)  diverged, released by "
+             + "/".join(RELEASE_REASONS)]
     for name, c in s["controllers"].items():
         q = c["mean_error_m"]
+        why = "/".join(str(c["released_by"][k]) for k in RELEASE_REASONS)
         lines.append(f"{name:18s} {c['runs']:5d} {100 * c['failure_rate']:6.1f}% "
-                     f"{_f(q['p50']):>15s} {_f(q['p95']):>7s} {_f(q['p99']):>7s} {_f(q['max']):>7s}")
+                     f"{_f(q['p50']):>15s} {_f(q['p95']):>7s} {_f(q['p99']):>7s} {_f(q['max']):>7s}"
+                     f"       {c['diverged_runs']}, {why}")
     for axis, entries in s["failure_rate_by_axis"].items():
         bins: dict[str, list[str]] = {}
         for e in entries:
@@ -124,7 +144,9 @@ def table(s: dict) -> str:
                                                        for b, v in bins.items()))
     lines.append("worst runs (max error after the transient):")
     for w in s["worst_runs"]:
-        lines.append(f"  #{w['index']} {w['controller']} max {_f(w['max_error_after_transient_m'])}"
+        why = f" ({w['release_reason']} at {w['release_t_s']:.2f} s)" if w["release_reason"] else ""
+        lines.append(f"  #{w['index']} {w['controller']}{why} max "
+                     f"{_f(w['max_error_after_transient_m'])}"
                      f" m, mean {_f(w['mean_error_m'])} m, {w['sensors']}, thruster "
                      f"{w['failed_thruster'] or 'none'}, current {w['current_speed_m_s']:.2f} m/s, "
                      f"model error {w['model_error']:.2f}, delay {w['delay_s']:g} s: {w['command']}")

@@ -39,15 +39,19 @@ from sitl.disturbances import Condition
 from sitl.plant import Plant, substeps
 from sitl.campaign.spec import MODEL_PARAMETERS, RunSpec
 
-__all__ = ["fly", "perturbed", "controller_config", "warm", "PHYSICS_DT", "METRIC_COLUMNS"]
+__all__ = ["fly", "perturbed", "controller_config", "warm", "PHYSICS_DT", "METRIC_COLUMNS",
+           "RELEASE_REASONS"]
 
 PHYSICS_DT = 0.0025
 #: the solver budget used in campaigns (s): large, so that wall time never stops an iteration
 SOLVER_BUDGET_S = 60.0
 METRIC_COLUMNS = ["mean_error_m", "p95_error_m", "max_error_m", "final_error_m",
                   "mean_error_after_transient_m", "max_error_after_transient_m",
-                  "diverged", "released", "failed", "solver_failures", "saturation_s",
-                  "tau_abs_max", "solve_ms_median"]
+                  "diverged", "released", "release_reason", "release_t_s", "failed",
+                  "solver_failures", "saturation_s", "tau_abs_max", "solve_ms_median",
+                  "tilt_max_rad"]
+#: release reasons in priority order (ties at one instant): see sitl.campaign.spec
+RELEASE_REASONS = ("solves", "tilt", "error")
 
 
 @functools.lru_cache(maxsize=None)
@@ -156,9 +160,17 @@ class _Sensors:
         return y
 
 
+def _first(t: np.ndarray, hit: np.ndarray) -> float:
+    """The first time where ``hit`` holds, inf if never."""
+    i = np.flatnonzero(hit)
+    return float(t[i[0]]) if i.size else math.inf
+
+
 def fly(spec: RunSpec) -> dict:
     """Run ``spec``; returns one result row: the run's inputs, :data:`METRIC_COLUMNS` and
-    ``wall_s``. Never raises for a bad run: a non-finite plant is ``diverged``."""
+    ``wall_s``. Never raises for a bad run: a non-finite plant is ``diverged``. ``failed`` =
+    ``diverged`` or ``released``; ``release_reason`` is the first of :data:`RELEASE_REASONS` to
+    happen (spec module doc), at ``release_t_s`` (the whole run is flown and measured anyway)."""
     t_wall = time.perf_counter()
     cfg = controller_config(spec.preset)
     dt = cfg.control_dt
@@ -195,6 +207,8 @@ def fly(spec: RunSpec) -> dict:
     status: list[str] = []
     X[0] = plant.x
     applied = np.zeros(NU)
+    in_a_row = 0
+    t_solves = math.inf          # the companion's solver release (spec module doc)
     for k in range(steps):
         r = ctrl.step(float(t[k]), sensors(k, plant.x))
         if r.solved:
@@ -202,6 +216,13 @@ def fly(spec: RunSpec) -> dict:
             if not r.ok:
                 failures.append(float(t[k]))
                 status.append(r.status)
+                in_a_row += 1
+                if t_solves == math.inf and t[k] >= spec.transient_s and (
+                        in_a_row > spec.max_failed_solves
+                        or ctrl.nmpc.fallback(float(t[k])) is None):
+                    t_solves = float(t[k])
+            else:
+                in_a_row = 0
         tau_hist[k] = r.tau
         cmd = r.tau
         if cmd_lat:
@@ -222,7 +243,14 @@ def fly(spec: RunSpec) -> dict:
     after = e[t >= spec.transient_s] if finite else e
     mean_after = float(np.mean(after)) if finite and after.size else (math.nan if finite else math.inf)
     max_after = float(np.max(after)) if finite and after.size else (math.nan if finite else math.inf)
-    released = bool(finite and after.size and max_after > spec.release_error_m)
+    tilt = np.maximum(np.abs(X[:, 3]), np.abs(X[:, 4]))
+    judged = t >= spec.transient_s                  # the start from the offset pose is not judged
+    with np.errstate(invalid="ignore"):           # NaN after a divergence compares False
+        t_tilt = _first(t, judged & (tilt > spec.max_tilt_rad))
+        t_error = _first(t, judged & (e > spec.release_error_m))
+    t_release, first = min(zip((t_solves, t_tilt, t_error), range(len(RELEASE_REASONS))))
+    reason = RELEASE_REASONS[first]
+    released = t_release < math.inf
     tau_max = np.array(cfg.nmpc.tau_max)
     saturated = np.any(np.abs(tau_hist) >= tau_max * (1.0 - 1e-6), axis=1)
     row = spec.inputs()
@@ -231,9 +259,11 @@ def fly(spec: RunSpec) -> dict:
         p95_error_m=float(np.percentile(e, 95)) if finite else math.inf,
         max_error_m=m["max_error_m"], final_error_m=m["final_error_m"],
         mean_error_after_transient_m=mean_after, max_error_after_transient_m=max_after,
-        diverged=not finite, released=released, failed=(not finite) or released,
+        diverged=not finite, released=released, release_reason=reason if released else "",
+        release_t_s=t_release if released else math.nan, failed=(not finite) or released,
         solver_failures=int(sum(s != "plant state non-finite" for s in status)),
         saturation_s=float(np.count_nonzero(saturated) * dt),
         tau_abs_max=m["tau_abs_max"], solve_ms_median=m["solve_ms_median"],
+        tilt_max_rad=float(np.max(tilt)) if finite else math.inf,
         wall_s=time.perf_counter() - t_wall)
     return row

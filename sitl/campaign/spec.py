@@ -15,6 +15,18 @@ Each axis is written in one of four forms::
     current_speed_m_s: {uniform: [0, 1]} # drawn per run, uniform in [lo, hi] (numeric axes)
     failed_thruster: {choice: [none, 1, 8]}  # drawn per run, each value equally likely
 
+What counts as a failed run (the ``failed`` column, :func:`sitl.campaign.sim.fly`): the plant
+diverged (non-finite state), or the run was *released*, for the first of these reasons to happen
+at or after ``transient_s`` (``release_reason``, at ``release_t_s``; the start from the
+trajectory's offset pose ``eta0`` is flown but not judged: on the vehicle a relative mission
+starts where the vehicle is):
+
+- ``solves``: more than ``max_failed_solves`` failed solves in a row, or a failed solve with no
+  previous plan to fly (the companion's own rule, ``controller.max_failed_solves``);
+- ``tilt``: roll or pitch beyond ``max_tilt_rad`` (the companion's ``limits.max_tilt``);
+- ``error``: a position error beyond ``release_error_m`` (the pilot takes over: the companion
+  itself has no such rule, it is the campaign's criterion).
+
 Errors are one-line :class:`~companion.config.ConfigError` s naming the file and the field.
 """
 
@@ -33,13 +45,17 @@ import numpy as np
 from companion.config import ConfigError, Section, read_yaml
 
 __all__ = ["AXES", "CONTROLLERS", "Axis", "Campaign", "RunSpec", "load_campaign", "run_spec",
-           "parse_only", "MODEL_PARAMETERS"]
+           "parse_only", "MODEL_PARAMETERS", "MAX_FAILED_SOLVES", "MAX_TILT_RAD"]
 
 #: the controllers a campaign compares (use_l1 False / True)
 CONTROLLERS = ("nmpc", "l1_nmpc")
 #: vehicle parameters the model error perturbs, each by its own factor (1 + U(-e, e))
 MODEL_PARAMETERS = ("m", "Ix", "Iy", "Iz") + tuple(f"added_mass{i}" for i in range(6)) + \
     tuple(f"linear_damping{i}" for i in range(6)) + tuple(f"quadratic_damping{i}" for i in range(6))
+#: defaults of the release rules the companion applies itself (config/companion.yaml
+#: controller.max_failed_solves and limits.max_tilt; tests/test_campaign.py checks they agree)
+MAX_FAILED_SOLVES = 3
+MAX_TILT_RAD = 1.0
 
 
 @dataclass(frozen=True)
@@ -84,6 +100,8 @@ class Campaign:
     axes: tuple[Axis, ...]
     release_error_m: float            # error after the transient beyond which the pilot takes over
     transient_s: float
+    max_failed_solves: int            # the companion's controller.max_failed_solves
+    max_tilt_rad: float               # the companion's limits.max_tilt
     source: str = ""
 
     @property
@@ -136,6 +154,8 @@ class RunSpec:
     duration_s: float
     release_error_m: float
     transient_s: float
+    max_failed_solves: int
+    max_tilt_rad: float
 
     def inputs(self) -> dict:
         """The run's inputs as flat columns (no model_factors)."""
@@ -200,7 +220,7 @@ def load_campaign(path: str | os.PathLike[str]) -> Campaign:
 
     root = read_yaml(path)
     root.only(["name", "master_seed", "duration_s", "seeds", "controllers", "presets", "axes",
-               "release_error_m", "transient_s"])
+               "release_error_m", "transient_s", "max_failed_solves", "max_tilt_rad"])
     controllers = tuple(root.items("controllers"))
     for i, c in enumerate(controllers):
         if c not in CONTROLLERS:
@@ -231,7 +251,9 @@ def load_campaign(path: str | os.PathLike[str]) -> Campaign:
         duration_s=duration, seeds=root.integer("seeds", 1, 1_000_000),
         controllers=controllers, presets=presets, axes=tuple(axes),
         release_error_m=root.number("release_error_m", 0.0, 100.0, 1.0, lo_open=True),
-        transient_s=transient, source=root.file)
+        transient_s=transient,
+        max_failed_solves=root.integer("max_failed_solves", 0, 20, MAX_FAILED_SOLVES),
+        max_tilt_rad=root.number("max_tilt_rad", 0.05, 1.5, MAX_TILT_RAD), source=root.file)
     if camp.runs > 10_000_000:
         raise root.fail("seeds", f"{camp.runs} runs: at most 10,000,000")
     return camp
@@ -268,7 +290,8 @@ def run_spec(c: Campaign, index: int) -> RunSpec:
                    current_direction_deg=float(v["current_direction_deg"]), model_error=e,
                    heading_deg=float(v["heading_deg"]), model_factors=factors,
                    noise_seed=noise_seed, duration_s=c.duration_s,
-                   release_error_m=c.release_error_m, transient_s=c.transient_s)
+                   release_error_m=c.release_error_m, transient_s=c.transient_s,
+                   max_failed_solves=c.max_failed_solves, max_tilt_rad=c.max_tilt_rad)
 
 
 def parse_only(text: str, runs: int) -> list[int]:

@@ -380,6 +380,7 @@ class KalmanEstimator:
     active: bool = False
     reasons: dict[str, int] = field(default_factory=dict)
     replays: int = 0                     # late samples / wrench events that re-fused the history
+    reinits: dict[str, int] = field(default_factory=dict)   # re-initialisations by source
 
     def __post_init__(self) -> None:
         c = self.cfg
@@ -593,12 +594,17 @@ class KalmanEstimator:
             s[0:3] = smp.z[:3]
             s[6:9] = R.T @ smp.z[3:6]
             var = self._R_pos
-        if reinit:      # after a jump the velocities and the disturbance are not known either
-            rest = [i for i in range(6, NS) if i not in idx]
+        if reinit:
+            # after a jump the disturbance that drives this source's states is not known either:
+            # the torques for the attitude, the forces for the position. The other source's
+            # states and disturbance stay: an attitude re-initialised while engaged in a current
+            # keeps the force that the current exerts (forgetting it lost the position for good:
+            # the campaign's realistic runs above ~0.35 m/s)
+            rest = list(range(15, 18)) if smp.kind == "attitude" else list(range(12, 15))
             P[rest, :] = 0.0
             P[:, rest] = 0.0
             P[rest, rest] = self._P0[rest]
-            s[NX:] = 0.0
+            s[rest] = 0.0
         P[idx, :] = 0.0
         P[:, idx] = 0.0
         P[idx, idx] = var
@@ -632,8 +638,11 @@ class KalmanEstimator:
             src.last_t = max(src.last_t, smp.t)
         elif (src.run >= self.tuning.reinit_after and not self.active) or \
                 (self.active and smp.kind == "attitude" and src.run >= ACTIVE_ATTITUDE_REINIT):
-            log.warning("estimator: %d %s samples rejected in a row%s: re-initialised from them",
-                        src.run, smp.kind, ": the model lost the attitude" if self.active else "")
+            # the attitude: routine on a slow link (the AHRS is believed); the position: a jump
+            log.log(logging.INFO if smp.kind == "attitude" else logging.WARNING,
+                    "estimator: %d %s samples rejected in a row%s: re-initialised from them",
+                    src.run, smp.kind, ": the model lost the attitude" if self.active else "")
+            self.reinits[smp.kind] = self.reinits.get(smp.kind, 0) + 1
             self._init_source(smp, reinit=True)
             ok = True
         self._prune()
@@ -644,7 +653,11 @@ class KalmanEstimator:
         src.run += 1
         self.reasons[why] = self.reasons.get(why, 0) + 1
         if src.rejected <= 5 or src.rejected % 100 == 0:
-            log.warning("estimator: sample rejected (%s), %d so far", why, src.rejected)
+            # a statistical gate refuses some genuine samples by design (1 in 10^4, more while
+            # the model is off): an attitude one is routine; a refused position is what can end
+            # in "stale telemetry"
+            log.log(logging.INFO if src is self.att else logging.WARNING,
+                    "estimator: sample rejected (%s), %d so far", why, src.rejected)
 
     def _restore_before(self, t: float) -> list[_Sample] | None:
         """Restore the latest posterior at or before ``t``; return the samples fused after it

@@ -99,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="MOTOR@T[:stuck]",
                    help="fail motor MOTOR (1..8) at T s of simulated time: no thrust (zero, the "
                         "default) or stuck at its pulse then (repeatable), e.g. 5@20 or 1@12.5:stuck")
+    p.add_argument("--truth", type=cliargs.file_in_existing_dir, default=None, metavar="FILE",
+                   help="write the true state as CSV (t,x,y,z,roll,pitch,yaw; vehicle s, NED m, "
+                        "rad) at 50 Hz: for benches that fly through the sensor profile")
     p.add_argument("--quiet", action="store_true", help="only warnings and errors")
     return p
 
@@ -115,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
                        scenario=args.scenario, speed=args.speed, lockstep=args.lockstep,
                        params_file=args.params, profile=args.profile, seed=args.seed,
                        params=dict(args.param), signing_key=args.signing_key,
-                       sensors=args.sensors, fail_thruster=args.fail_thruster)
+                       sensors=args.sensors, fail_thruster=args.fail_thruster,
+                       truth_log=args.truth)
         emu.start()
     except ConfigError as exc:
         print(f"rov-sitl: error: {exc}", file=sys.stderr)

@@ -49,8 +49,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="folder for demo.rrd, demo.png, demo.json (default out/demo)")
     p.add_argument("--depth", type=cliargs.float_in(-1.0, 300.0, " m"), default=12.0, metavar="M",
                    help="start depth, m, in [-1, 300] (default 12: the sine climbs 10 m above its start)")
+    p.add_argument("--sensors", default="realistic", metavar="NAME",
+                   help="rov-sitl's sensor profile (config/sitl.yaml sensors.profiles; default "
+                        "realistic: DVL-like 5 Hz fixes, noise, 30-40 ms of link, T200 lag; ideal: "
+                        "the exact state at 50 Hz)")
     p.add_argument("--no-rerun", action="store_true", help="do not write the Rerun recording")
     return p
+
+
+def true_error(truth_csv, ticks: list[tuple[float, float, np.ndarray]]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The true position error at each tick: rov-sitl's truth log (vehicle time) interpolated
+    at the tick's vehicle time ``now - offset`` (the companion's vehicle clock), against the
+    reference at the tick's own time. Returns (error, true positions, reference positions), one
+    row per tick, or None without a usable log."""
+    try:
+        data = np.loadtxt(truth_csv, delimiter=",", skiprows=1, ndmin=2)
+    except (OSError, ValueError):
+        return None
+    if data.shape[0] < 2 or not ticks:
+        return None
+    tv = np.array([now - off for now, off, _ in ticks])
+    p = np.column_stack([np.interp(tv, data[:, 0], data[:, c]) for c in (1, 2, 3)])
+    ref = np.array([r for _, _, r in ticks])
+    return np.linalg.norm(p - ref, axis=1), p, ref
 
 
 def _result_name(result: int) -> str:
@@ -76,10 +98,18 @@ def run(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     overrides = dict(trajectory=args.trajectory, controller_preset=args.preset,
                      use_l1=False if args.no_l1 else None)
+    if args.sensors != "ideal":
+        # a vehicle with a DVL, latency and thruster lag: the filter and the delay compensation
+        # (config/companion.yaml estimator: the setting for such a vehicle, opt-in)
+        overrides.update(state_filter="kalman", compensate_delay=True)
     load_companion_config("companion.yaml", **overrides)   # bad config: one line, before starting
     from sitl.disturbances import load_condition
 
     load_condition(args.scenario)      # unknown scenario: one-line error before anything starts
+    from sitl.emulator import load_sitl_config, sensor_profile
+
+    sensor_profile(load_sitl_config("sitl.yaml"), args.sensors)   # unknown profile: one line
+    truth_csv = args.out / "truth.csv"
     telemetry = None
     port = free_port()
     url = f"tcp:127.0.0.1:{port}"
@@ -89,15 +119,18 @@ def run(args: argparse.Namespace) -> int:
     # disarms a vehicle that hears no pilot input for FS_PILOT_TIMEOUT (3 s)
     companion.prepare(StatusLine())
     with sitl_process(scenario=args.scenario, duration=args.duration + 60, port=port,
-                      extra=["--depth", f"{args.depth:g}"]) as (sitl, url):
-        print(f"rov-demo: rov-sitl on {url} (scenario {args.scenario}, start depth {args.depth:g} m)",
-              flush=True)
+                      extra=["--depth", f"{args.depth:g}", "--sensors", args.sensors,
+                             "--truth", str(truth_csv)]) as (sitl, url):
+        print(f"rov-demo: rov-sitl on {url} (scenario {args.scenario}, sensors {args.sensors}, "
+              f"start depth {args.depth:g} m)", flush=True)
         if not args.no_rerun:
             from companion.telemetry import RerunTelemetry
 
             telemetry = RerunTelemetry.from_spec(["save", str(args.out / "demo.rrd")])
             companion.telemetry = telemetry
         history: list[tuple[float, np.ndarray, np.ndarray]] = []
+        # for the true error: (companion time, vehicle clock offset, the reference now)
+        truth_ticks: list[tuple[float, float, np.ndarray]] = []
         start = time.monotonic()
         engaged_at: list[float] = []
         status = StatusLine()
@@ -136,6 +169,9 @@ def run(args: argparse.Namespace) -> int:
                     if not engaged_at:
                         engaged_at.append(now)
                     history.append((now - engaged_at[0], rep.x.copy(), rep.x_ref.copy()))
+                    off = companion.estimator.clock.offset(now)
+                    if off is not None and rep.p_ref_now is not None:
+                        truth_ticks.append((now, off, rep.p_ref_now.copy()))
                     if engaged_at and now - engaged_at[0] >= args.duration:
                         companion.stop_requested = True
                 if now - last_line[0] >= 0.2:
@@ -184,12 +220,21 @@ def run(args: argparse.Namespace) -> int:
         t = np.array([h[0] for h in history])
         x = np.array([h[1] for h in history])
         ref = np.array([h[2] for h in history])
-        err = np.linalg.norm(x[:, :3] - ref[:, :3], axis=1)
+        believed = np.linalg.norm(x[:, :3] - ref[:, :3], axis=1)
+        true = true_error(truth_csv, truth_ticks)
+        if true is not None and len(true[0]) == len(t):
+            err, x, ref = true[0], np.c_[true[1], x[:, 3:]], np.c_[true[2], ref[:, 3:]]
+        else:
+            log.warning("no truth log from rov-sitl: the error shown is the companion's own estimate")
+            err = believed
         d = np.array(loop.stats.durations) * 1e3
         summary = {
             "trajectory": args.trajectory, "scenario": args.scenario, "duration_s": float(t[-1]),
             "controller": f"{companion.controller_cfg.preset}{' + L1' if cfg.use_l1 else ''}",
+            "sensors": args.sensors, "state_filter": cfg.state_filter,
+            "compensate_delay": cfg.compensate_delay,
             "rate_hz": cfg.rate_hz, "mean_error_m": float(err.mean()), "max_error_m": float(err.max()),
+            "estimated_mean_error_m": float(believed.mean()),
             **{k: v for k, v in error_stats(t, err).items() if "transient" in k},
             "final_error_m": float(err[-1]), "overruns": loop.stats.overruns, "ticks": loop.stats.ticks,
             "tick_ms_median": float(np.median(d)), "tick_ms_p99": float(np.percentile(d, 99)),

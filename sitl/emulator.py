@@ -480,6 +480,10 @@ class DelayLine:
 # ---------------------------------------------------------------------------------------------
 # The emulator
 # ---------------------------------------------------------------------------------------------
+#: rate of the truth log (``Emulator(truth_log=)``, ``rov-sitl --truth``)
+TRUTH_LOG_HZ = 50.0
+
+
 class Emulator:
     """An emulated ArduSub BlueROV2 Heavy on MAVLink endpoints (see the module docstring).
 
@@ -510,7 +514,8 @@ class Emulator:
                  x0: Sequence[float] | None = None, sensors: str | None = None,
                  signing_key: "SigningKey | str | os.PathLike[str] | None" = None,
                  link_latency_s: float | None = None,
-                 fail_thruster: Sequence[Any] | None = None) -> None:
+                 fail_thruster: Sequence[Any] | None = None,
+                 truth_log: str | os.PathLike[str] | None = None) -> None:
         cfg = config if isinstance(config, SitlConfig) else load_sitl_config(config or "sitl.yaml")
         self.cfg = cfg
         if not (math.isfinite(speed) and 0.01 <= speed <= 1000.0):
@@ -533,6 +538,16 @@ class Emulator:
                                    for i in range(thr.n)]
         self.thrusters: ThrusterConfig = thr
         self.fail_thruster = thruster_failures(fail_thruster)
+        # the true state for a bench that flies through rov-sitl's sensors (rov-demo --sensors):
+        # CSV "t,x,y,z,roll,pitch,yaw" (vehicle s, NED m, rad) at TRUTH_LOG_HZ, line-buffered
+        self._truth_every = max(1, round(cfg.rate_hz / TRUTH_LOG_HZ))
+        self._truth = None
+        if truth_log is not None:
+            try:
+                self._truth = open(truth_log, "w", buffering=1, encoding="utf-8")
+            except OSError as exc:
+                raise ConfigError(f"--truth {truth_log}: cannot write ({exc.strerror})") from None
+            self._truth.write("t,x,y,z,roll,pitch,yaw\n")
         self._stuck: dict[int, float] = {}      # motor -> the pulse it is stuck at (or 1500)
         self.physical_directions = tuple(int(d) for d in physical_directions)
         pwm_to_wrench(np.full(thr.n, 1500.0), thr, self.physical_directions)   # validates
@@ -825,6 +840,8 @@ class Emulator:
             with self._cv:
                 self._cv.notify_all()
             self.server.close()
+            if self._truth is not None:
+                self._truth.close()
 
     def _params_pending(self) -> bool:
         return any(p.param_queue for p in self.server.peers())
@@ -872,6 +889,10 @@ class Emulator:
             self.tau = self.tau + self._lag_alpha * (self._tau_cmd - self.tau)
             self.plant.step(self.tau)
             self._history.append(self.plant.x.copy())
+            if self._truth is not None and self.plant.steps % self._truth_every == 0:
+                xt = self.plant.x
+                self._truth.write(f"{self.plant.t:.4f},{xt[0]:.5f},{xt[1]:.5f},{xt[2]:.5f},"
+                                  f"{xt[3]:.5f},{xt[4]:.5f},{xt[5]:.5f}\n")
             if self._fixes is not None:
                 self._fixes.update(self.plant.t, self._history[0])
             self._update_origin()

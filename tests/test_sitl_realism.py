@@ -340,3 +340,32 @@ def test_pilot_input_failsafe_off_in_sitl_mode():
         gcs.arm()
         emu.advance(10.0)
         assert emu.snapshot().armed and not emu.snapshot().failsafe_pilot
+
+
+def test_truth_log_records_the_true_state_at_50_hz_while_the_sensors_lie(tmp_path):
+    """rov-sitl --truth: what a bench needs to judge a flight through the realistic profile
+    (rov-demo): the plant's own state, not the DVL-like fixes the vehicle reports."""
+    log = tmp_path / "truth.csv"
+    with running_emulator(lockstep=True, sensors="realistic", truth_log=log, scenario="current") as emu, \
+            MavClient(emu.ports[0], source_system=250) as gcs:
+        gcs.set_message_interval(32, 50.0)                       # LOCAL_POSITION_NED
+        emu.advance(2.0)
+        snap = emu.snapshot()
+        reported = None
+        while (m := gcs.conn.recv_match(type="LOCAL_POSITION_NED", blocking=False)) is not None:
+            reported = m
+    rows = np.loadtxt(log, delimiter=",", skiprows=1)
+    assert rows.shape[1] == 7
+    assert np.diff(rows[:, 0]) == pytest.approx(0.02)              # 50 Hz of vehicle time
+    assert rows[-1, 0] == pytest.approx(snap.t, abs=0.02)
+    last = rows[np.argmin(abs(rows[:, 0] - snap.t))]
+    assert last[1:4] == pytest.approx(snap.x[:3], abs=0.01)       # the truth (current: drifting)
+    assert reported is not None and abs(reported.x - last[1]) > 1e-4   # the fixes are not it
+
+
+def test_truth_log_in_a_missing_folder_is_one_config_error(tmp_path):
+    from companion.config import ConfigError
+    from sitl.emulator import Emulator
+
+    with pytest.raises(ConfigError, match="--truth .*cannot write"):
+        Emulator(truth_log=tmp_path / "no" / "truth.csv", listen=["tcp:127.0.0.1:0"])

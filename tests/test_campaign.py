@@ -144,15 +144,17 @@ def test_fly_without_effects_matches_closed_loop_simulate() -> None:
     c = load_campaign("campaigns/quick.yaml")
     s = dataclasses.replace(run_spec(c, 1), sensors="ideal", failed_thruster=0, delay_s=0.0,
                             model_error=0.0, model_factors=(1.0,) * 22, current_speed_m_s=0.5,
-                            current_direction_deg=90.0, heading_deg=math.nan, duration_s=1.0)
+                            current_direction_deg=90.0, heading_deg=math.nan, duration_s=1.0,
+                            estimator="none")
     row = fly(s)
-    res = simulate(load_vehicle(), controller_config("realtime"), load_trajectory("sine"),
+    res = simulate(load_vehicle(), controller_config("realtime", s.rate_hz), load_trajectory("sine"),
                    Condition("c", "current", (0.5 * math.cos(math.pi / 2), 0.5, 0.0)),
                    use_l1=True, duration=1.0, seed=s.noise_seed)
     assert row["mean_error_m"] == res.metrics["mean_error_m"]
     assert row["max_error_m"] == res.metrics["max_error_m"]
     # and each effect changes the run
-    for change in ({"failed_thruster": 5}, {"sensors": "realistic"}, {"delay_s": 0.1}):
+    for change in ({"failed_thruster": 5}, {"sensors": "realistic"}, {"delay_s": 0.1},
+                   {"estimator": "kalman"}, {"rate_hz": 40.0}):
         assert fly(dataclasses.replace(s, **change))["mean_error_m"] != row["mean_error_m"]
 
 
@@ -166,6 +168,17 @@ def test_fly_without_effects_matches_closed_loop_simulate() -> None:
     (("{uniform: [0.0, 0.4]}", "{grid: [0.0, 5.0]}"), "axes.model_error.grid[1]: = 5.0"),
     (("heading_deg:", "heading:"), "axes.heading: unknown field"),
     (("{uniform: [0, 360]}", "{between: [0, 360]}"), "axes.current_direction_deg: = "),
+    (("sensors: realistic", "sensors: realistic\n  estimator: ekf"),
+     "axes.estimator: = 'ekf': must be one of none, kalman, kalman_no_lookahead"),
+    (("sensors: realistic", "sensors: realistic\n  estimator: {grid: [kalman, kalman]}"),
+     "axes.estimator.grid: = ['kalman', 'kalman']: values repeat"),
+    (("sensors: realistic", "sensors: realistic\n  rate_hz: 30"),
+     "axes.rate_hz: = 30: the period 0.0333333 s must be a whole multiple of 0.005 s"),
+    (("sensors: realistic", "sensors: realistic\n  rate_hz: 8"),
+     "axes.rate_hz: = 8: preset realtime's nmpc.dt = 0.05 s must be a whole multiple"),
+    (("sensors: realistic", "sensors: realistic\n  rate_hz: {uniform: [10, 20]}"),
+     "axes.rate_hz: a control rate is a fixed value"),
+    (("sensors: realistic", "sensors: realistic\n  rate_hz: 500"), "axes.rate_hz: = 500: must be a number in [1, 200]"),
 ])
 def test_validation_errors_are_one_line(tmp_path: Path, capsys, edit, message) -> None:
     f = tmp_path / "bad.yaml"
@@ -289,7 +302,7 @@ def test_release_reason_is_the_first_rule_broken_after_the_transient() -> None:
     s = dataclasses.replace(run_spec(c, 0), sensors="ideal", failed_thruster=5, delay_s=0.0,
                             model_error=0.0, model_factors=(1.0,) * 22, current_speed_m_s=0.0,
                             heading_deg=math.nan, duration_s=1.0, transient_s=0.0,
-                            release_error_m=100.0, max_tilt_rad=0.05)
+                            release_error_m=100.0, max_tilt_rad=0.05, estimator="none")
     tilt = fly(s)
     assert tilt["tilt_max_rad"] > 0.05
     assert (tilt["failed"], tilt["released"], tilt["diverged"]) == (True, True, False)
@@ -302,3 +315,101 @@ def test_release_reason_is_the_first_rule_broken_after_the_transient() -> None:
     judged_never = fly(dataclasses.replace(s, release_error_m=0.001, transient_s=1.5))
     assert (judged_never["failed"], judged_never["release_reason"]) == (False, "")
     assert math.isnan(judged_never["release_t_s"])
+
+
+def test_estimator_and_rate_default_to_the_companions_and_are_in_the_digest(tmp_path: Path) -> None:
+    from companion.settings import load_companion_config
+
+    cfg = load_companion_config()
+    want = "none" if cfg.state_filter != "kalman" else (
+        "kalman" if cfg.compensate_delay else "kalman_no_lookahead")
+    f = tmp_path / "t.yaml"
+    f.write_text(TINY)
+    c = load_campaign(f)
+    assert (run_spec(c, 0).estimator, run_spec(c, 0).rate_hz) == (want, cfg.rate_hz)
+    digests = {c.digest}
+    for extra in ("estimator: none", "estimator: kalman", "rate_hz: 40"):
+        f.write_text(TINY.replace("sensors: realistic", f"sensors: realistic\n  {extra}"))
+        digests.add(load_campaign(f).digest)
+        assert run_spec(load_campaign(f), 0).inputs()[extra.split(":")[0]] == \
+            {"estimator: none": "none", "estimator: kalman": "kalman", "rate_hz: 40": 40.0}[extra]
+    assert len(digests) == 3 + (want not in ("none", "kalman"))   # the default's file is one of them
+    # a grid over the estimator: one cell per value
+    f.write_text(TINY.replace("sensors: realistic", "sensors: realistic\n  estimator: {grid: [none, kalman]}"))
+    g = load_campaign(f)
+    assert g.runs == 8 and [run_spec(g, i).estimator for i in (0, 3, 4, 7)] == ["none", "none", "kalman", "kalman"]
+
+
+def _realistic(controller: int, **kw):
+    """A realistic-sensor run of quick.yaml without current, failure or model error, 6 s."""
+    c = load_campaign("campaigns/quick.yaml")
+    kw = {"duration_s": 6.0, "transient_s": 3.0, **kw}
+    return dataclasses.replace(run_spec(c, controller), sensors="realistic", failed_thruster=0,
+                               model_error=0.0, model_factors=(1.0,) * 22, current_speed_m_s=0.0,
+                               heading_deg=math.nan, **kw)
+
+
+def test_the_kalman_path_is_flown_as_the_service_flies_it(monkeypatch) -> None:
+    """estimator kalman at 20 Hz: the filter fuses samples stamped when they were measured (50 Hz
+    streams), gets each tick's wrench acting command_delay(rtt) later, and the NMPC starts from
+    kf.state(t + delay_estimate(rtt, period)) with the reference at the same look-ahead, rtt as
+    TIMESYNC measures it; the same spec twice gives the same row."""
+    import sitl.campaign.sim as sim
+    from companion.estimator import command_delay, delay_estimate
+
+    s = _realistic(1, delay_s=0.05, estimator="kalman", rate_hz=20.0, duration_s=2.0)
+    calls: dict[str, list] = {"state": [], "wrench": [], "att": [], "pos": [], "step": []}
+
+    class Spy(sim.KalmanEstimator):
+        def state(self, t):
+            calls["state"].append(t)
+            return super().state(t)
+
+        def on_wrench(self, t, tau, delay=0.0):
+            calls["wrench"].append((t, tau is None, delay))
+            return super().on_wrench(t, tau, delay)
+
+        def on_attitude(self, t, vals):
+            calls["att"].append(t)
+            return super().on_attitude(t, vals)
+
+        def on_position(self, t, vals):
+            calls["pos"].append(t)
+            return super().on_position(t, vals)
+
+    real_step = sim.TrackingController.step
+
+    def step(self, t, x):
+        calls["step"].append(t)
+        return real_step(self, t, x)
+
+    monkeypatch.setattr(sim, "KalmanEstimator", Spy)
+    monkeypatch.setattr(sim.TrackingController, "step", step)
+    row = sim.fly(s)
+    rtt = 0.03 + 0.03 + 2 * 0.05 + 0.05            # the realistic profile's latencies each way
+    look = delay_estimate(rtt, 0.05)
+    ticks = [k * 0.05 for k in range(40)]
+    assert calls["step"] == pytest.approx([t + look for t in ticks])
+    assert calls["state"][-40:] == pytest.approx([t + look for t in ticks])
+    run = [w for w in calls["wrench"] if not w[1]]                  # the run's known wrenches
+    assert [w[0] for w in run] == pytest.approx(ticks)
+    assert {round(w[2], 12) for w in run} == {round(command_delay(rtt), 12)}
+    assert all(w[1] for w in calls["wrench"] if w[0] < 0)           # before engage: unknown
+    # stamps on the 50 Hz grid; at 20 Hz the batch keeps the latest attitude of each tick
+    for t in calls["att"] + calls["pos"]:
+        assert abs(t / 0.02 - round(t / 0.02)) < 1e-6
+    assert 35 <= sum(t >= 0 for t in calls["att"]) <= 40
+    assert _strip([row]) == _strip([sim.fly(s)])
+
+
+def test_the_filter_tracks_realistic_sensors_better_than_the_raw_samples() -> None:
+    """The companion's controller (L1 + NMPC) on the realistic profile, 6 s. Measured: 0.17 m
+    mean error after the transient with the samples as they are, 0.033 m with the filter;
+    at 0.05 s extra delay each way 5.0 m (tilt release) against 0.10 m."""
+    from sitl.campaign.sim import fly
+
+    raw, kf = (fly(_realistic(1, delay_s=0.0, estimator=e)) for e in ("none", "kalman"))
+    assert not kf["failed"] and kf["mean_error_after_transient_m"] < 0.06
+    assert kf["mean_error_after_transient_m"] < 0.4 * raw["mean_error_after_transient_m"]
+    raw, kf = (fly(_realistic(1, delay_s=0.05, estimator=e)) for e in ("none", "kalman"))
+    assert raw["failed"] and not kf["failed"] and kf["max_error_after_transient_m"] < 0.3

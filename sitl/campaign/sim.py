@@ -1,30 +1,50 @@
-"""One campaign run: the closed loop of :mod:`sitl.closed_loop` with the campaign's effects.
+"""One campaign run: the companion's closed loop with the campaign's effects.
 
 :func:`sitl.closed_loop.simulate` has no hook between the plant and the controller, so
 :func:`fly` runs its loop itself with the same parts (``Plant``, ``TrackingController``,
-``RunResult``, ``metrics``) and adds, between them:
+``RunResult``, ``metrics``) and flies what the companion flies:
 
+- the controller at the companion's rate (``rate_hz``, default config/companion.yaml
+  ``loop.rate_hz``): the preset through ``companion.service.at_rate`` (the L1 at the tick, the
+  NMPC every ``nmpc.dt``);
 - the truth plant's model error: each parameter of :data:`~sitl.campaign.spec.MODEL_PARAMETERS`
   multiplied by its own factor, while the controller keeps the nominal model (so its compiled
   code is the same for every run and is built once);
-- the sensor profile (``sensors.profiles`` of config/sitl.yaml) at the state level: DVL-like
-  horizontal position fixes at ``rate_hz`` held between fixes, with white noise, a random-walk
-  drift and dropouts (held); velocity, attitude, rate and depth white noise; telemetry latency
-  plus jitter (FIFO, never reordered), command latency and the thrusters' first-order lag;
-- ``delay_s``: added to the profile's telemetry and command latencies;
+- the telemetry as the companion reads it: ATTITUDE and LOCAL_POSITION_NED streams at
+  companion.yaml's ``telemetry.attitude_hz`` / ``position_hz``, each message measured from the
+  truth at its instant and stamped with it (what the service gets by mapping the vehicle's
+  ``time_boot_ms``), with the sensor profile's noise (``sensors.profiles`` of config/sitl.yaml),
+  DVL-like horizontal fixes at its ``rate_hz`` repeated bit-identically between fixes (random-walk
+  drift, dropouts held), read ``telemetry_latency + delay_s + U(0, jitter)`` later in order;
+- ``estimator`` (spec module doc): ``none`` gives the controller the latest samples as they are
+  (``companion.state.StateEstimator.state``); ``kalman*`` fuses each tick's samples (a
+  ``TickBatch``) at their stamps into a compiled :class:`~companion.estimator.KalmanEstimator`
+  fed with each tick's wrench acting ``command_delay(rtt)`` later, and the NMPC starts from
+  ``kf.state(t + lookahead)`` with the reference at ``t + lookahead``, ``lookahead =
+  delay_estimate(rtt, period)`` (``kalman``; 0 for ``kalman_no_lookahead``), where ``rtt`` is
+  what TIMESYNC measures in the service: the profile's telemetry + command latencies, twice
+  ``delay_s`` and one tick (the reply waits for the next tick to be read). As in the service
+  before engage, the vehicle streams for :data:`PREROLL_S` at its start pose with the wrench
+  unknown;
+- the command: ``command_latency + delay_s`` late, through the thrusters' first-order lag, on a
+  :data:`~sitl.campaign.spec.TIME_STEP_S` grid;
 - a failed thruster: the plant receives ``B diag(alive) B^+ tau`` (the allocator, not told,
   still asks the dead motor for its share).
 
-With none of these (ideal sensors, no delay, no failure, no model error) the loop is step for
-step that of ``simulate`` (tests/test_campaign.py checks equal metrics). The solver's wall-clock
-budget is lifted (``max_cpu_time``) so that iteration counts, not the machine's load, decide every
-solve: the same run gives the same numbers on any worker.
+With ``estimator: none``, ideal sensors and no delay the loop is step for step that of
+``simulate`` at the same rate (the truth at each tick, the command at once; tests/
+test_campaign.py checks equal metrics): the paper's reference. With a filter the companion's
+whole path is flown even on ideal sensors (the filter and the look-ahead are part of what is
+compared). The solver's wall-clock budget is lifted (``max_cpu_time``) so that iteration counts,
+not the machine's load, decide every solve, and nothing reads a clock: the same run gives the
+same numbers on any worker.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import math
 import time
 from collections import deque
@@ -32,33 +52,45 @@ from collections import deque
 import numpy as np
 
 from companion.control import ControllerConfig, TrackingController, load_controller_config
-from companion.model import NU, NX, Vehicle, load_vehicle
+from companion.service import at_rate
+from companion.estimator import KalmanEstimator, TickBatch, command_delay, delay_estimate
+from companion.model import NU, NX, Rzyx, Vehicle, load_vehicle
 from companion.reference import Trajectory, load_trajectory
 from sitl.closed_loop import RunResult, metrics
 from sitl.disturbances import Condition
 from sitl.plant import Plant, substeps
-from sitl.campaign.spec import MODEL_PARAMETERS, RunSpec
+from sitl.campaign.spec import MODEL_PARAMETERS, TIME_STEP_S, RunSpec, companion_defaults
 
 __all__ = ["fly", "perturbed", "controller_config", "warm", "PHYSICS_DT", "METRIC_COLUMNS",
            "RELEASE_REASONS"]
 
 PHYSICS_DT = 0.0025
+#: s the vehicle streams telemetry before the run (engage): the filter's first samples
+PREROLL_S = 1.0
 #: the solver budget used in campaigns (s): large, so that wall time never stops an iteration
 SOLVER_BUDGET_S = 60.0
 METRIC_COLUMNS = ["mean_error_m", "p95_error_m", "max_error_m", "final_error_m",
                   "mean_error_after_transient_m", "max_error_after_transient_m",
                   "diverged", "released", "release_reason", "release_t_s", "failed",
                   "solver_failures", "saturation_s", "tau_abs_max", "solve_ms_median",
-                  "tilt_max_rad"]
+                  "tilt_max_rad", "estimator_rejected", "estimator_diverged"]
 #: release reasons in priority order (ties at one instant): see sitl.campaign.spec
 RELEASE_REASONS = ("solves", "tilt", "error")
 
 
 @functools.lru_cache(maxsize=None)
-def controller_config(preset: str) -> ControllerConfig:
-    """The preset with the solver budget lifted (module doc)."""
-    cfg = load_controller_config(preset=preset)
+def controller_config(preset: str, rate_hz: float) -> ControllerConfig:
+    """The preset at the companion's control rate (``companion.service.at_rate``: the L1 at the
+    tick, the NMPC every ``nmpc.dt``) with the solver budget lifted (module doc)."""
+    cfg = at_rate(load_controller_config(preset=preset), 1.0 / rate_hz)
     return dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, max_cpu_time=SOLVER_BUDGET_S))
+
+
+@functools.lru_cache(maxsize=None)
+def _companion():
+    """config/companion.yaml (telemetry stream rates, the filter's tuning)."""
+    from companion.settings import load_companion_config
+    return load_companion_config()
 
 
 @functools.lru_cache(maxsize=None)
@@ -88,14 +120,29 @@ def _thruster_map(failed: int) -> np.ndarray:
     return B @ np.diag(alive) @ np.linalg.pinv(B)
 
 
-def warm(presets: list[str]) -> dict:
-    """Build (or load from the cache) each preset's controller code in this process: call once
-    per worker before the runs. Returns {preset: seconds}."""
+@functools.lru_cache(maxsize=None)
+def _controller(preset: str, rate_hz: float, trajectory: str, use_l1: bool) -> TrackingController:
+    """One controller per worker and setup, reset at the start of each run (``reset`` forgets
+    the plan, the warm start and the L1's state: tests/test_campaign.py checks that a run gives
+    the same row after another run as in a fresh process)."""
+    return TrackingController(_vehicle(), controller_config(preset, rate_hz), _trajectory(trajectory),
+                              use_l1)
+
+
+def warm(presets: list[str], rate_hz: float | None = None) -> dict:
+    """Build (or load from the cache) each preset's controller code and the Kalman filter's
+    compiled model in this process: call once per worker before the runs (``rate_hz``: the
+    campaign's, default companion.yaml's; the code does not depend on it). Returns
+    {preset or "kalman": seconds}."""
+    rate = companion_defaults()["rate_hz"] if rate_hz is None else rate_hz
     out = {}
     for p in presets:
         t0 = time.perf_counter()
-        TrackingController(_vehicle(), controller_config(p), _trajectory("sine"), True)
+        TrackingController(_vehicle(), controller_config(p, rate), _trajectory("sine"), True)
         out[p] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    KalmanEstimator(_vehicle(), _companion()).compile()
+    out["kalman"] = time.perf_counter() - t0
     return out
 
 
@@ -112,52 +159,76 @@ def perturbed(v: Vehicle, factors: tuple[float, ...]) -> Vehicle:
                                 for i, a in enumerate(v.quadratic_damping)))
 
 
-class _Sensors:
-    """What the controller sees at each tick (module doc); ideal + no delay: the truth."""
+@dataclasses.dataclass
+class _Message:
+    t: float                  # when the vehicle measured it (its stamp, on the companion's clock)
+    arrival: float            # when the companion reads it
+    vals: np.ndarray          # ATTITUDE [phi theta psi p q r] / LOCAL_POSITION_NED [x y z vN vE vD]
 
-    def __init__(self, profile, delay_s: float, dt: float, rng: np.random.Generator) -> None:
-        self.p, self.dt, self.rng = profile, dt, rng
-        self.lat = int(round((profile.telemetry_latency_s + delay_s) / dt))
-        self.jit = profile.jitter_s / dt
-        self.history: deque = deque(maxlen=self.lat + int(math.ceil(self.jit)) + 2)
-        self.last_k = -1
-        self.fix_every = int(round(1.0 / (profile.position_rate_hz * dt))) if profile.position_model else 0
-        self.fix: np.ndarray | None = None
+
+class _Streams:
+    """ATTITUDE and LOCAL_POSITION_NED as the companion receives them (module doc): measured at
+    the stream instants from the truth, with the profile's noise, DVL-like horizontal fixes held
+    between fixes (bit-identical, as ArduSub repeats them), and read ``latency + U(0, jitter)``
+    later, each stream in order (FIFO)."""
+
+    def __init__(self, profile, latency_s: float, fix_period: float, rng: np.random.Generator) -> None:
+        self.p, self.lat, self.rng = profile, latency_s, rng
+        self.fix_period = fix_period if profile.position_model else 0.0
+        self.next_fix = -math.inf
+        self.fix: np.ndarray | None = None       # [x, y, vN, vE, vD] of the held fix
         self.drift = np.zeros(2)
-        self.dropout_until = -1.0
-        self.ideal = (profile == type(profile)(name=profile.name)) and self.lat == 0
+        self.dropout_until = -math.inf
+        self.queues: dict[str, deque] = {"attitude": deque(), "position": deque()}
+        self.last_arrival = {"attitude": -math.inf, "position": -math.inf}
 
-    def __call__(self, k: int, x: np.ndarray) -> np.ndarray:
-        if self.ideal:
-            return x
+    def _send(self, kind: str, t: float, vals: np.ndarray) -> None:
+        jit = self.rng.uniform(0.0, self.p.jitter_s) if self.p.jitter_s > 0 else 0.0
+        arrival = max(t + self.lat + jit, self.last_arrival[kind])
+        self.last_arrival[kind] = arrival
+        self.queues[kind].append(_Message(t, arrival, vals))
+
+    def attitude(self, t: float, x: np.ndarray) -> None:
         p, rng = self.p, self.rng
-        self.history.append(x.copy())
-        age = self.lat + (int(rng.uniform(0.0, self.jit)) if self.jit > 0 else 0)
-        src = max(k - age, self.last_k, 0)          # FIFO: never older than the last one shown
-        self.last_k = src
-        y = self.history[-1 - min(k - src, len(self.history) - 1)].copy()
-        t = k * self.dt
-        if self.fix_every:
-            if p.dropout_per_s > 0 and t >= self.dropout_until and \
-                    rng.uniform() < p.dropout_per_s * self.dt:
-                self.dropout_until = t + rng.exponential(p.dropout_mean_s)
-            if self.fix is None or (k % self.fix_every == 0 and t >= self.dropout_until):
-                self.drift += rng.normal(0.0, p.position_drift_m_sqrt_s * math.sqrt(
-                    self.fix_every * self.dt), 2)
-                fix = y.copy()
-                fix[:2] += self.drift + rng.normal(0.0, p.position_noise_m, 2)
-                fix[6:9] += rng.normal(0.0, p.velocity_noise_m_s, 3)
-                self.fix = fix
-            y[:2], y[6:9] = self.fix[:2], self.fix[6:9]
-        elif p.velocity_noise_m_s > 0:
-            y[6:9] += rng.normal(0.0, p.velocity_noise_m_s, 3)
-        if p.depth_noise_m > 0:
-            y[2] += rng.normal(0.0, p.depth_noise_m)
+        vals = np.concatenate([x[3:6], x[9:12]])
         if p.attitude_noise_rad > 0:
-            y[3:6] += rng.normal(0.0, p.attitude_noise_rad, 3)
+            vals[:3] += rng.normal(0.0, p.attitude_noise_rad, 3)
         if p.rate_noise_rad_s > 0:
-            y[9:12] += rng.normal(0.0, p.rate_noise_rad_s, 3)
-        return y
+            vals[3:] += rng.normal(0.0, p.rate_noise_rad_s, 3)
+        self._send("attitude", t, vals)
+
+    def position(self, t: float, x: np.ndarray, period: float) -> None:
+        p, rng = self.p, self.rng
+        v_ned = Rzyx(float(x[3]), float(x[4]), float(x[5])) @ x[6:9]
+        if self.fix_period:
+            if p.dropout_per_s > 0 and t >= self.dropout_until and \
+                    rng.uniform() < p.dropout_per_s * period:
+                self.dropout_until = t + rng.exponential(p.dropout_mean_s)
+            if self.fix is None or (t >= self.next_fix - 1e-9 and t >= self.dropout_until):
+                self.drift += rng.normal(0.0, p.position_drift_m_sqrt_s * math.sqrt(self.fix_period), 2)
+                xy = x[:2] + self.drift + rng.normal(0.0, p.position_noise_m, 2)
+                self.fix = np.concatenate([xy, v_ned + rng.normal(0.0, p.velocity_noise_m_s, 3)])
+                self.next_fix = t + self.fix_period
+            xy, vel = self.fix[:2], self.fix[2:]
+        else:
+            xy, vel = x[:2], (v_ned + rng.normal(0.0, p.velocity_noise_m_s, 3)
+                              if p.velocity_noise_m_s > 0 else v_ned)
+        z = x[2] + (rng.normal(0.0, p.depth_noise_m) if p.depth_noise_m > 0 else 0.0)
+        self._send("position", t, np.concatenate([xy, [z], vel]))
+
+    def arrived(self, now: float, kind: str) -> list[_Message]:
+        """The messages of stream ``kind`` read by ``now`` (in order), removed from the stream."""
+        q, out = self.queues[kind], []
+        while q and q[0].arrival <= now + 1e-12:
+            out.append(q.popleft())
+        return out
+
+
+def _samples_state(att: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """The 12-state from the latest ATTITUDE and LOCAL_POSITION_NED, as
+    companion.state.StateEstimator.state builds it (estimator ``none``)."""
+    R = Rzyx(float(att[0]), float(att[1]), float(att[2]))
+    return np.concatenate([pos[:3], att[:3], R.T @ pos[3:6], att[3:]])
 
 
 def _first(t: np.ndarray, hit: np.ndarray) -> float:
@@ -166,15 +237,33 @@ def _first(t: np.ndarray, hit: np.ndarray) -> float:
     return float(t[i[0]]) if i.size else math.inf
 
 
+def _plain(spec: RunSpec, profile) -> bool:
+    """The loop of ``simulate``: the truth at each tick, no delay (module doc)."""
+    return spec.estimator == "none" and spec.delay_s == 0.0 and \
+        profile == type(profile)(name=profile.name)
+
+
 def fly(spec: RunSpec) -> dict:
+    """:func:`_fly` with the filter's per-sample warnings kept out of the worker's log (a
+    campaign has thousands of runs: the row counts them, ``estimator_rejected``)."""
+    est_log = logging.getLogger("companion.estimator")
+    level = est_log.level
+    est_log.setLevel(logging.ERROR)
+    try:
+        return _fly(spec)
+    finally:
+        est_log.setLevel(level)
+
+
+def _fly(spec: RunSpec) -> dict:
     """Run ``spec``; returns one result row: the run's inputs, :data:`METRIC_COLUMNS` and
     ``wall_s``. Never raises for a bad run: a non-finite plant is ``diverged``. ``failed`` =
     ``diverged`` or ``released``; ``release_reason`` is the first of :data:`RELEASE_REASONS` to
-    happen (spec module doc), at ``release_t_s`` (the whole run is flown and measured anyway)."""
+    happen (spec module doc), at ``release_t_s`` (the whole run is flown and measured anyway).
+    A pure function of ``spec``: no clock, no state carried between runs (except compiled code)."""
     t_wall = time.perf_counter()
-    cfg = controller_config(spec.preset)
+    cfg = controller_config(spec.preset, spec.rate_hz)
     dt = cfg.control_dt
-    substeps(dt, PHYSICS_DT)
     steps = int(round(spec.duration_s / dt))
     nominal = _vehicle()
     traj = _trajectory(spec.trajectory)
@@ -187,17 +276,63 @@ def fly(spec: RunSpec) -> dict:
     x0 = np.concatenate([eta0, np.zeros(6)])
     rng = np.random.default_rng(spec.noise_seed)
     profile = _profile(spec.sensors)
-    sensors = _Sensors(profile, spec.delay_s, dt, rng)
-    cmd_lat = int(round((profile.command_latency_s + spec.delay_s) / dt))
+    plain = _plain(spec, profile)
+    h = dt if plain else TIME_STEP_S              # the plant's and the actuators' step
+    substeps(h, PHYSICS_DT)
+    fine = int(round(dt / h))
+    comp = _companion()
+    att_every = max(1, int(round(1.0 / (comp.attitude_hz * h))))      # stream periods in steps
+    pos_every = max(1, int(round(1.0 / (comp.position_hz * h))))
+    # the link: what TIMESYNC measures (both ways + the tick's wait) and what the companion derives
+    rtt = profile.telemetry_latency_s + profile.command_latency_s + 2.0 * spec.delay_s + dt
+    lookahead = delay_estimate(rtt, dt) if spec.estimator == "kalman" else 0.0
+    streams = None if plain else _Streams(profile, profile.telemetry_latency_s + spec.delay_s,
+                                          1.0 / profile.position_rate_hz if profile.position_model
+                                          else 0.0, rng)
+    kf = batch = None
+    if spec.estimator != "none":
+        kf = KalmanEstimator(nominal, comp)
+        kf.compile()                                  # once per worker (lru-cached): warm()
+        batch = TickBatch()
+    cmd_lat = int(round((profile.command_latency_s + spec.delay_s) / h))
     cmd_queue: deque = deque([np.zeros(NU)] * cmd_lat)
     T = profile.thruster_time_constant_s
-    lag = 1.0 if T <= 0 else 1.0 - math.exp(-dt / T)
+    lag = 1.0 if T <= 0 else 1.0 - math.exp(-h / T)
     tmap = _thruster_map(spec.failed_thruster) if spec.failed_thruster else None
 
-    ctrl = TrackingController(nominal, cfg, traj, spec.controller == "l1_nmpc")
+    ctrl = _controller(spec.preset, spec.rate_hz, spec.trajectory, spec.controller == "l1_nmpc")
     plant = Plant(perturbed(nominal, spec.model_factors), cond, physics_dt=PHYSICS_DT,
                   seed=spec.noise_seed, x0=x0)
-    ctrl.reset(x0)
+    latest = {"attitude": None, "position": None}
+
+    def observe(now: float, active: bool) -> np.ndarray:
+        """The state the tick at ``now`` works on (the service's _state)."""
+        assert streams is not None
+        for kind in ("attitude", "position"):
+            for m in streams.arrived(now, kind):
+                latest[kind] = m.vals
+                if batch is not None:
+                    (batch.attitude if kind == "attitude" else batch.position)(m.t, m.vals)
+        if kf is None:
+            if latest["attitude"] is None or latest["position"] is None:
+                return np.full(NX, np.nan)       # nothing read yet (only before the run)
+            return _samples_state(latest["attitude"], latest["position"])
+        batch.fuse_into(kf)
+        kf.active = active
+        return kf.state(now + lookahead)
+
+    if not plain:
+        # before engage the vehicle sits at x0 and streams (PREROLL_S); the wrench is not ours
+        n_pre = int(round(PREROLL_S / h))
+        for j in range(-n_pre, 0):
+            if j % att_every == 0:
+                streams.attitude(j * h, x0)
+            if j % pos_every == 0:
+                streams.position(j * h, x0, pos_every * h)
+            if j % fine == 0:
+                if kf is not None:
+                    kf.on_wrench(j * h, None)
+                observe(j * h, False)
     t = np.arange(steps + 1) * dt
     X = np.empty((steps + 1, NX))
     tau_hist = np.zeros((steps, NU))
@@ -209,9 +344,26 @@ def fly(spec: RunSpec) -> dict:
     applied = np.zeros(NU)
     in_a_row = 0
     t_solves = math.inf          # the companion's solver release (spec module doc)
+    t_lost = math.inf            # the filter's propagation diverged: neutral from then on
     for k in range(steps):
-        r = ctrl.step(float(t[k]), sensors(k, plant.x))
-        if r.solved:
+        if t_lost == math.inf:
+            try:
+                x = plant.x if plain else observe(float(t[k]), True)
+            except FloatingPointError:   # the service's tick error: neutral and release
+                t_lost = float(t[k])
+                failures.append(t_lost)
+                status.append("estimator diverged")
+        if t_lost < math.inf:
+            tau_hist[k] = 0.0
+            r = None
+        else:
+            if k == 0:
+                ctrl.reset(x)
+            t_ctrl = float(t[k]) + lookahead
+            r = ctrl.step(t_ctrl, x)
+        if r is None:
+            pass
+        elif r.solved:
             solve_ms.append(r.solve_ms)
             if not r.ok:
                 failures.append(float(t[k]))
@@ -219,17 +371,28 @@ def fly(spec: RunSpec) -> dict:
                 in_a_row += 1
                 if t_solves == math.inf and t[k] >= spec.transient_s and (
                         in_a_row > spec.max_failed_solves
-                        or ctrl.nmpc.fallback(float(t[k])) is None):
+                        or ctrl.nmpc.fallback(t_ctrl) is None):
                     t_solves = float(t[k])
             else:
                 in_a_row = 0
-        tau_hist[k] = r.tau
-        cmd = r.tau
-        if cmd_lat:
-            cmd_queue.append(r.tau)
-            cmd = cmd_queue.popleft()
-        applied = cmd if lag == 1.0 else applied + lag * (cmd - applied)
-        X[k + 1] = plant.advance(applied if tmap is None else tmap @ applied, dt)
+        tau = np.zeros(NU) if r is None else r.tau
+        tau_hist[k] = tau
+        if kf is not None and r is not None:
+            kf.on_wrench(float(t[k]), tau, delay=command_delay(rtt))
+        for j in range(fine):
+            n = k * fine + j
+            if streams is not None:
+                if n % att_every == 0:
+                    streams.attitude(n * h, plant.x)
+                if n % pos_every == 0:
+                    streams.position(n * h, plant.x, pos_every * h)
+            cmd = tau
+            if cmd_lat:
+                cmd_queue.append(tau)
+                cmd = cmd_queue.popleft()
+            applied = cmd if lag == 1.0 else applied + lag * (cmd - applied)
+            plant.advance(applied if tmap is None else tmap @ applied, h)
+        X[k + 1] = plant.x
         if not np.all(np.isfinite(X[k + 1])):
             X[k + 1:] = np.nan
             failures.append(float(t[k]))
@@ -248,6 +411,9 @@ def fly(spec: RunSpec) -> dict:
     with np.errstate(invalid="ignore"):           # NaN after a divergence compares False
         t_tilt = _first(t, judged & (tilt > spec.max_tilt_rad))
         t_error = _first(t, judged & (e > spec.release_error_m))
+    # a diverged filter is the companion's own release, counted with the solver's (the report
+    # knows three reasons); status names it; judged from the end of the transient like the rest
+    t_solves = min(t_solves, max(t_lost, spec.transient_s))
     t_release, first = min(zip((t_solves, t_tilt, t_error), range(len(RELEASE_REASONS))))
     reason = RELEASE_REASONS[first]
     released = t_release < math.inf
@@ -261,9 +427,12 @@ def fly(spec: RunSpec) -> dict:
         mean_error_after_transient_m=mean_after, max_error_after_transient_m=max_after,
         diverged=not finite, released=released, release_reason=reason if released else "",
         release_t_s=t_release if released else math.nan, failed=(not finite) or released,
-        solver_failures=int(sum(s != "plant state non-finite" for s in status)),
+        solver_failures=int(sum(s not in ("plant state non-finite", "estimator diverged")
+                                for s in status)),
+        estimator_diverged=t_lost < math.inf,
         saturation_s=float(np.count_nonzero(saturated) * dt),
         tau_abs_max=m["tau_abs_max"], solve_ms_median=m["solve_ms_median"],
         tilt_max_rad=float(np.max(tilt)) if finite else math.inf,
+        estimator_rejected=kf.rejected if kf is not None else 0,
         wall_s=time.perf_counter() - t_wall)
     return row

@@ -15,6 +15,17 @@ Each axis is written in one of four forms::
     current_speed_m_s: {uniform: [0, 1]} # drawn per run, uniform in [lo, hi] (numeric axes)
     failed_thruster: {choice: [none, 1, 8]}  # drawn per run, each value equally likely
 
+Two axes say how the companion is flown rather than what it meets; their defaults are what
+config/companion.yaml says (:func:`companion_defaults`):
+
+- ``estimator``: ``none`` (the latest gated samples as they are), ``kalman`` (the Kalman filter
+  of companion/estimator.py and the NMPC started over the telemetry -> actuation delay:
+  ``estimator.filter: kalman`` + ``compensate_delay: true``) or ``kalman_no_lookahead`` (the
+  filter without the look-ahead: ``compensate_delay: false``);
+- ``rate_hz``: the companion's control rate (``loop.rate_hz``); each preset's ``nmpc.dt`` must be
+  a whole number of its periods and the period a whole number of :data:`TIME_STEP_S` (fixed or
+  grid / choice values only).
+
 What counts as a failed run (the ``failed`` column, :func:`sitl.campaign.sim.fly`): the plant
 diverged (non-finite state), or the run was *released*, for the first of these reasons to happen
 at or after ``transient_s`` (``release_reason``, at ``release_t_s``; the start from the
@@ -22,7 +33,9 @@ trajectory's offset pose ``eta0`` is flown but not judged: on the vehicle a rela
 starts where the vehicle is):
 
 - ``solves``: more than ``max_failed_solves`` failed solves in a row, or a failed solve with no
-  previous plan to fly (the companion's own rule, ``controller.max_failed_solves``);
+  previous plan to fly (the companion's own rule, ``controller.max_failed_solves``); also a
+  Kalman filter whose prediction diverged (the service's tick error: neutral and release; the
+  row's ``estimator_diverged``);
 - ``tilt``: roll or pitch beyond ``max_tilt_rad`` (the companion's ``limits.max_tilt``);
 - ``error``: a position error beyond ``release_error_m`` (the pilot takes over: the companion
   itself has no such rule, it is the campaign's criterion).
@@ -32,6 +45,7 @@ Errors are one-line :class:`~companion.config.ConfigError` s naming the file and
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import itertools
 import json
@@ -45,7 +59,8 @@ import numpy as np
 from companion.config import ConfigError, Section, read_yaml
 
 __all__ = ["AXES", "CONTROLLERS", "Axis", "Campaign", "RunSpec", "load_campaign", "run_spec",
-           "parse_only", "MODEL_PARAMETERS", "MAX_FAILED_SOLVES", "MAX_TILT_RAD"]
+           "parse_only", "MODEL_PARAMETERS", "MAX_FAILED_SOLVES", "MAX_TILT_RAD", "ESTIMATORS",
+           "TIME_STEP_S", "companion_defaults"]
 
 #: the controllers a campaign compares (use_l1 False / True)
 CONTROLLERS = ("nmpc", "l1_nmpc")
@@ -56,6 +71,21 @@ MODEL_PARAMETERS = ("m", "Ix", "Iy", "Iz") + tuple(f"added_mass{i}" for i in ran
 #: controller.max_failed_solves and limits.max_tilt; tests/test_campaign.py checks they agree)
 MAX_FAILED_SOLVES = 3
 MAX_TILT_RAD = 1.0
+#: how the companion's state reaches the NMPC (module doc)
+ESTIMATORS = ("none", "kalman", "kalman_no_lookahead")
+#: the campaign's time grid off the plain path (s): latencies, telemetry streams, thruster lag
+TIME_STEP_S = 0.005
+
+
+@functools.lru_cache(maxsize=None)
+def companion_defaults() -> dict[str, Any]:
+    """The ``estimator`` and ``rate_hz`` a campaign flies unless it says otherwise: config/
+    companion.yaml's ``estimator.filter`` + ``estimator.compensate_delay`` and ``loop.rate_hz``."""
+    from companion.settings import load_companion_config
+    cfg = load_companion_config()
+    est = "none" if cfg.state_filter != "kalman" else (
+        "kalman" if cfg.compensate_delay else "kalman_no_lookahead")
+    return {"estimator": est, "rate_hz": float(cfg.rate_hz)}
 
 
 @dataclass(frozen=True)
@@ -77,6 +107,10 @@ AXES: dict[str, AxisDef] = {
     "current_direction_deg": AxisDef("number", -360.0, 360.0, 0.0, "direction the current flows to, from north (deg)"),
     "model_error": AxisDef("number", 0.0, 0.9, 0.0, "bound e: each truth parameter x (1 + U(-e, e)), controller nominal"),
     "heading_deg": AxisDef("number", -180.0, 180.0, None, "starting heading (deg); default the trajectory's"),
+    # last: they draw nothing, so adding them left every earlier campaign's draws as they were
+    "estimator": AxisDef("name", default="companion", help="none | kalman | kalman_no_lookahead (module doc); "
+                                                          "default config/companion.yaml's"),
+    "rate_hz": AxisDef("number", 1.0, 200.0, "companion", "control rate (Hz); default companion.yaml loop.rate_hz"),
 }
 
 
@@ -149,6 +183,8 @@ class RunSpec:
     current_direction_deg: float
     model_error: float
     heading_deg: float                # nan: the trajectory's own
+    estimator: str                    # one of ESTIMATORS
+    rate_hz: float                    # the companion's control rate
     model_factors: tuple[float, ...]  # one per MODEL_PARAMETERS
     noise_seed: int
     duration_s: float
@@ -165,6 +201,8 @@ class RunSpec:
 
 
 def _known(what: str) -> list[str]:
+    if what == "estimator":
+        return list(ESTIMATORS)
     if what == "trajectory":
         from companion.cliargs import reference_names
         return reference_names()
@@ -241,8 +279,10 @@ def load_campaign(path: str | os.PathLike[str]) -> Campaign:
         if axes_sec.has(name):
             axes.append(_axis(axes_sec, name))
         else:
-            axes.append(Axis(name, "fixed", (_value(axes_sec, name, d.default, "")
-                                             if d.default is not None else math.nan,)))
+            default = companion_defaults()[name] if d.default == "companion" else d.default
+            axes.append(Axis(name, "fixed", (_value(axes_sec, name, default, "")
+                                             if default is not None else math.nan,)))
+    _check_rates(axes_sec, axes[list(AXES).index("rate_hz")], presets)
     duration = root.number("duration_s", 0.0, 3600.0, lo_open=True)
     transient = root.number("transient_s", 0.0, 3600.0, 5.0)
     camp = Campaign(
@@ -257,6 +297,26 @@ def load_campaign(path: str | os.PathLike[str]) -> Campaign:
     if camp.runs > 10_000_000:
         raise root.fail("seeds", f"{camp.runs} runs: at most 10,000,000")
     return camp
+
+
+def _check_rates(sec: Section, axis: Axis, presets: tuple[str, ...]) -> None:
+    """Every rate must fit each preset's NMPC interval and the time grid (module doc)."""
+    from companion.control import load_controller_config
+
+    if axis.form == "uniform":
+        raise sec.fail("rate_hz", "a control rate is a fixed value, a grid or a choice, not uniform")
+    for rate in axis.values:
+        period = 1.0 / rate
+        ticks = period / TIME_STEP_S
+        if abs(ticks - round(ticks)) > 1e-6:
+            raise sec.fail("rate_hz", f"= {rate:g}: the period {period:g} s must be a whole "
+                                      f"multiple of {TIME_STEP_S:g} s")
+        for p in presets:
+            dt = load_controller_config(preset=p).nmpc.dt
+            every = round(dt / period)
+            if every < 1 or abs(every * period - dt) > 1e-9:
+                raise sec.fail("rate_hz", f"= {rate:g}: preset {p}'s nmpc.dt = {dt:g} s must be a "
+                                          f"whole multiple of the period {period:g} s")
 
 
 def run_spec(c: Campaign, index: int) -> RunSpec:
@@ -288,7 +348,8 @@ def run_spec(c: Campaign, index: int) -> RunSpec:
                    failed_thruster=int(v["failed_thruster"]), delay_s=float(v["delay_s"]),
                    current_speed_m_s=float(v["current_speed_m_s"]),
                    current_direction_deg=float(v["current_direction_deg"]), model_error=e,
-                   heading_deg=float(v["heading_deg"]), model_factors=factors,
+                   heading_deg=float(v["heading_deg"]), estimator=str(v["estimator"]),
+                   rate_hz=float(v["rate_hz"]), model_factors=factors,
                    noise_seed=noise_seed, duration_s=c.duration_s,
                    release_error_m=c.release_error_m, transient_s=c.transient_s,
                    max_failed_solves=c.max_failed_solves, max_tilt_rad=c.max_tilt_rad)

@@ -46,7 +46,8 @@ Optimal control problem at each solve, with nodes ``k = 0..N`` spaced ``dt`` apa
 
 The solver sits behind :class:`NMPC`, which owns the warm start (the last plan shifted by the
 time since it was computed) and the bookkeeping; a backend only solves one OCP. ``solver:
-ipopt`` (:class:`IpoptBackend`) is the full-convergence reference; ``solver: rti``
+ipopt`` (:class:`IpoptBackend`) is the full-convergence reference (it replaces the shifted
+guess's held last node by the model's step, see there); ``solver: rti``
 (:class:`RtiBackend`) is the fast path: real-time iteration, one Gauss-Newton QP per interval
 solved by HPIPM, with the linearisation and QP data generated as C, compiled with the system
 compiler and cached on disk (:func:`compiled`). Backends are looked up in :data:`BACKENDS`.
@@ -361,7 +362,17 @@ class BackendResult:
 
 
 class IpoptBackend:
-    """Full-convergence solve with IPOPT (quiet), warm-started with primal and dual guesses."""
+    """Full-convergence solve with IPOPT (quiet), warm-started from the shifted plan.
+
+    On a warm start (duals given) the guess's last node is replaced by the model's step from
+    the node before it under the guess's last input (:meth:`tail_propagated`): the shift holds
+    the plan's last node, which leaves a defect of about one interval of motion in the last
+    shooting constraint (0.2 m at 1 m/s on the paper preset). From that guess IPOPT's first
+    step jumped the yaw rate by ~6 rad/s, where the RK4 model is far from linear, and the
+    solve ran out of iterations (2 of the paper grid's solves at max_iter 100); from the
+    propagated tail the same solves converge in 5-9 iterations to the same optimum. The duals
+    are passed on, but IPOPT uses them only with ``warm_start_init_point`` (left off).
+    """
 
     name = "ipopt"
 
@@ -384,11 +395,28 @@ class IpoptBackend:
         nlp = {"x": ocp.w, "p": ocp.p, "f": ocp.J, "g": ocp.g}
         self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
 
+    def tail_propagated(self, w0: np.ndarray) -> np.ndarray:
+        """``w0`` with its last node X_N = F(X_{N-1}, U_{N-1}) (the model's step, no current),
+        so the last shooting constraint holds at the guess; every other entry unchanged. A
+        non-finite step (a guess outside the model's domain) leaves ``w0`` as it was."""
+        ocp = self.ocp
+        N = ocp.N
+        X, U = ocp.split(np.asarray(w0, dtype=float))
+        x_tail = np.array(ocp.F(X[N - 1], U[N - 1], np.zeros(3))).ravel()
+        if not np.isfinite(x_tail).all():
+            return w0
+        X = X.copy()
+        X[N] = x_tail
+        return ocp.join(X, U)
+
     def solve(self, p: np.ndarray, w0: np.ndarray, lam_w: np.ndarray | None,
               lam_g: np.ndarray | None) -> BackendResult:
         ocp = self.ocp
+        warm = lam_w is not None and lam_g is not None
+        if warm:
+            w0 = self.tail_propagated(w0)
         args = dict(x0=w0, p=p, lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
-        if lam_w is not None and lam_g is not None:
+        if warm:
             args.update(lam_x0=lam_w, lam_g0=lam_g)
         sol = self.solver(**args)
         st = self.solver.stats()

@@ -73,7 +73,9 @@ paper:
     state_bounds:          # roll and pitch within +-80 deg keep T_zyx (eq. 5) away from its singularity
       phi: [-1.4, 1.4]
       theta: [-1.4, 1.4]
-    max_iter: 100
+    max_iter: 100          # measured (100 s helix runs): median 6-8 iterations, at most 63
+                           # (helix, model); the warm start's last node is the model's step
+                           # (companion/nmpc.py, IpoptBackend): held, 2 solves hit 100
     tol: 1.0e-6
     max_cpu_time: 2.0
   l1:

@@ -76,15 +76,21 @@ def test_warm_start_by_shifting_reduces_iterations(vehicle, paper_cfg):
     m = NMPC(vehicle, cfg)
     tr = load_trajectory("sine")
     x0 = np.concatenate([tr.eta0, np.zeros(6)])
-    r0 = m.solve(0.0, x0, *(_problem(cfg)[1:]))
-    # the plant does what the plan said: the warm start is then nearly the solution
-    x1 = r0.X[1]
-    x_ref1, _ = tr.state(cfg.dt + cfg.dt * np.arange(cfg.N + 1))
-    r1 = m.solve(cfg.dt, x1, x_ref1, np.zeros((cfg.N, 6)))
-    cold = NMPC(vehicle, cfg).solve(cfg.dt, x1, x_ref1, np.zeros((cfg.N, 6)))
-    assert r1.ok and cold.ok
-    assert r1.iterations < cold.iterations
-    assert np.allclose(r1.tau, cold.tau, atol=1e-3)
+    r = m.solve(0.0, x0, *(_problem(cfg)[1:]))
+    # the plant does what the plan said: the warm start (the plan shifted, its last node
+    # propagated) is then nearly the solution. Over six solves it saves a third of the
+    # iterations (34 against 55 measured); a single solve may tie.
+    warm_iters = cold_iters = 0
+    for k in range(1, 7):
+        xk = r.X[1]
+        x_ref, _ = tr.state(k * cfg.dt + cfg.dt * np.arange(cfg.N + 1))
+        r = m.solve(k * cfg.dt, xk, x_ref, np.zeros((cfg.N, 6)))
+        cold = NMPC(vehicle, cfg).solve(k * cfg.dt, xk, x_ref, np.zeros((cfg.N, 6)))
+        assert r.ok and cold.ok
+        assert np.allclose(r.tau, cold.tau, atol=1e-3)
+        warm_iters += r.iterations
+        cold_iters += cold.iterations
+    assert warm_iters < 0.8 * cold_iters, (warm_iters, cold_iters)
 
 
 def test_failed_solve_is_reported_not_applied(vehicle, paper_cfg):

@@ -136,27 +136,34 @@ def _time_estimator(vehicle, t: np.ndarray, states: np.ndarray, taus: np.ndarray
     from companion.estimator import KalmanEstimator, TickBatch
     from companion.model import Rzyx
 
-    batch = TickBatch()
-    kf = KalmanEstimator(vehicle)
-    kf.compile()
-    kf.active = True
-    out = np.empty(len(taus))
+    # the telemetry first (outside the timing): per tick, the (stamp, attitude, position)
+    # samples that arrived since the last one
     ts = 1.0 / ESTIMATOR_STREAM_HZ
     fix_every = max(1, round(ESTIMATOR_STREAM_HZ / ESTIMATOR_FIX_HZ))
-    k = 0
-    fix = None
-    for i, tau in enumerate(taus):
-        t0 = time.perf_counter()
+    per_tick: list[list[tuple[float, np.ndarray, np.ndarray]]] = []
+    k, fix = 0, None
+    for i in range(len(taus)):
+        tick = []
         while k * ts <= t[i] + 1e-9:
             s = k * ts
             j = min(int(np.searchsorted(t, s, side="right")) - 1, len(t) - 2)
             w = (s - t[j]) / (t[j + 1] - t[j])
             x = (1 - w) * states[j] + w * states[j + 1]
-            batch.attitude(s, x[[3, 4, 5, 9, 10, 11]])
             if fix is None or k % fix_every == 0:
                 fix = np.r_[x[0:2], 0.0, Rzyx(*x[3:6]) @ x[6:9]]
-            batch.position(s, np.r_[fix[0:2], x[2], fix[3:6]])
+            tick.append((s, x[[3, 4, 5, 9, 10, 11]], np.r_[fix[0:2], x[2], fix[3:6]]))
             k += 1
+        per_tick.append(tick)
+    batch = TickBatch()
+    kf = KalmanEstimator(vehicle)
+    kf.compile()
+    kf.active = True
+    out = np.empty(len(taus))
+    for i, tau in enumerate(taus):
+        t0 = time.perf_counter()
+        for s, att, pos in per_tick[i]:
+            batch.attitude(s, att)
+            batch.position(s, pos)
         batch.fuse_into(kf)                 # as the service: the tick's samples (TickBatch)
         kf.on_wrench(t[i], tau)
         kf.state(t[i] + ESTIMATOR_LOOKAHEAD_S)
@@ -325,7 +332,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"  thrusters_step: closed loop done in {time.perf_counter() - t0:.0f} s", flush=True)
     setups.append({"name": "l1", "N": n.N, "dt": base.control_dt, **_stats(l1_ms),
                    "mean_error_m": fast.metrics["mean_error_m"], "fallbacks": 0})
-    est_ms = _time_estimator(veh, fast.t, fast.x, fast.tau)
+    # the filter works at the companion's tick (config/companion.yaml loop.rate_hz), not at
+    # the bench's control_dt: each tick fuses the samples that arrived since the last one
+    from companion.settings import load_companion_config
+    every = max(1, round(load_companion_config("companion.yaml").period / base.control_dt))
+    est_ms = _time_estimator(veh, fast.t[::every], fast.x[::every], fast.tau[::every])
     setups.append({"name": "estimator", "N": n.N, "dt": base.control_dt, **_stats(est_ms),
                    "mean_error_m": fast.metrics["mean_error_m"], "fallbacks": 0})
     if alloc is not None:

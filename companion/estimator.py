@@ -595,16 +595,18 @@ class KalmanEstimator:
             s[6:9] = R.T @ smp.z[3:6]
             var = self._R_pos
         if reinit:
-            # after a jump the disturbance that drives this source's states is not known either:
-            # the torques for the attitude, the forces for the position. The other source's
-            # states and disturbance stay: an attitude re-initialised while engaged in a current
-            # keeps the force that the current exerts (forgetting it lost the position for good:
-            # the campaign's realistic runs above ~0.35 m/s)
-            rest = list(range(15, 18)) if smp.kind == "attitude" else list(range(12, 15))
+            # after a jump the velocities and the disturbance are uncertain again (their
+            # covariance back to the prior), but only the disturbance that drives this source's
+            # states is forgotten: the torques for the attitude, the forces for the position. An
+            # attitude re-initialised while engaged in a current keeps the force the current
+            # exerts (zeroing it lost the position for good in the campaign's realistic runs
+            # above ~0.35 m/s); keeping the velocities' covariance as well made the filter
+            # overconfident on ideal sensors (campaign runs with solver failures at once)
+            rest = [i for i in range(6, NS) if i not in idx]
             P[rest, :] = 0.0
             P[:, rest] = 0.0
             P[rest, rest] = self._P0[rest]
-            s[rest] = 0.0
+            s[list(range(15, 18)) if smp.kind == "attitude" else list(range(12, 15))] = 0.0
         P[idx, :] = 0.0
         P[:, idx] = 0.0
         P[idx, idx] = var

@@ -189,7 +189,8 @@ def parse_tuning(sec: Any) -> KalmanTuning:
 #: the filter's CasADi functions, by name: (inputs) -> (outputs)
 #:   kf_predict (s, P, tau, h, q) -> (s', P'): one RK4 step of the process model and
 #:              P' = F P F' + diag(q), F the step's Jacobian
-#:   kf_step    (s, tau, h) -> s': the same step without the covariance (state prediction)
+#:   kf_steps   (s, taus, hs) -> s': STEPS_PER_CALL such steps without the covariance (the
+#:              state prediction), each with its own wrench (a column of taus) and length
 #:   kf_update_attitude (s, P, z, r) -> (s', P', nis): ATTITUDE, six rows; nis per gate block
 #:              (angles, rates); the angle residuals wrapped to [-pi, pi]
 #:   kf_update_position (s, P, z, r) -> (s', P', nis): LOCAL_POSITION_NED, six rows: position
@@ -198,8 +199,12 @@ def parse_tuning(sec: Any) -> KalmanTuning:
 #: Each update is the Kalman update with the Joseph form, y = z - h(s), S = H P H' + diag(r),
 #: K = P H' S^-1, s' = s + K y, P' = (I - K H) P (I - K H)' + K diag(r) K' (symmetrised),
 #: nis_b = y_b' S_bb^-1 y_b per block b.
-FUNCTION_NAMES = ("kf_predict", "kf_step", "kf_update_attitude", "kf_update_position",
+FUNCTION_NAMES = ("kf_predict", "kf_steps", "kf_update_attitude", "kf_update_position",
                   "kf_update_depth")
+#: consecutive refused positions that are logged as a WARNING (fewer: INFO)
+POSITION_RUN_WARNING = 3
+#: steps of kf_steps per call (a step of length 0 is none): the look-ahead in one or two calls
+STEPS_PER_CALL = 5
 #: gate blocks of each update: (name, rows of its measurement)
 _BLOCKS = {"kf_update_attitude": (("angles", (0, 1, 2)), ("rates", (3, 4, 5))),
            "kf_update_position": (("position", (0, 1, 2)), ("velocity", (3, 4, 5))),
@@ -222,7 +227,14 @@ def _functions(vehicle: Vehicle) -> dict[str, ca.Function]:
     k4 = f(x + h * k3, u, vc)
     s_next = ca.vertcat(x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), d)
     step_jac = ca.Function("kf_step_jac", [s, tau, h], [s_next, ca.jacobian(s_next, s)])
-    out = {"kf_step": ca.Function("kf_step", [s, tau, h], [s_next])}
+    out: dict[str, ca.Function] = {}
+    # STEPS_PER_CALL steps in one call, each with its own wrench and length (0: no step)
+    step = ca.Function("kf_step", [s, tau, h], [s_next])
+    taus, hs = ca.SX.sym("taus", NU, STEPS_PER_CALL), ca.SX.sym("hs", STEPS_PER_CALL)
+    sk = s
+    for k in range(STEPS_PER_CALL):
+        sk = step(sk, taus[:, k], hs[k])
+    out["kf_steps"] = ca.Function("kf_steps", [s, taus, hs], [sk])
     R = Rzyx(s[3], s[4], s[5])
     meas = {"kf_update_attitude": ca.vertcat(s[3:6], s[9:12]),
             "kf_update_position": ca.vertcat(s[0:3], R @ s[6:9]),
@@ -534,26 +546,36 @@ class KalmanEstimator:
 
     def _propagate(self, s: np.ndarray, P: np.ndarray | None, t0: float, t1: float
                    ) -> tuple[np.ndarray, np.ndarray | None]:
-        fn = self._fn["kf_step" if P is None else "kf_predict"]
+        segs = self._segments(t0, t1)
+        if P is None:                     # the state alone: STEPS_PER_CALL steps a call
+            fn = self._fn["kf_steps"]
+            taus, hs = fn.args[1].reshape(STEPS_PER_CALL, NU), fn.args[2]   # column-major
+            for c in range(0, len(segs), STEPS_PER_CALL):
+                chunk = segs[c:c + STEPS_PER_CALL]
+                hs[:] = 0.0
+                for k, (a, b, inp) in enumerate(chunk):
+                    taus[k] = self._mean_wrench(inp, a, b)
+                    hs[k] = b - a
+                fn.args[0][:] = s
+                fn()
+                s = fn.res[0].copy()
+            if not np.all(np.isfinite(s)):
+                raise FloatingPointError("estimator propagation diverged")
+            return s, None
+        fn = self._fn["kf_predict"]
         args = fn.args
-        for a, b, inp in self._segments(t0, t1):
+        for a, b, inp in segs:
+            q = self._q(b - a, inp)
+            if inp is not None and inp.jump is not None and a == inp.t:
+                q[6:12] += inp.jump       # the change may act a little earlier or later
             args[0][:] = s
-            if P is None:
-                args[1][:] = self._mean_wrench(inp, a, b)
-                args[2][0] = b - a
-                fn()
-                s = fn.res[0].copy()
-            else:
-                q = self._q(b - a, inp)
-                if inp is not None and inp.jump is not None and a == inp.t:
-                    q[6:12] += inp.jump       # the change may act a little earlier or later
-                args[1][:] = P.ravel(order="F")
-                args[2][:] = self._mean_wrench(inp, a, b)
-                args[3][0] = b - a
-                args[4][:] = q
-                fn()
-                s = fn.res[0].copy()
-                P = fn.res[1].reshape(NS, NS, order="F").copy()
+            args[1][:] = P.ravel(order="F")
+            args[2][:] = self._mean_wrench(inp, a, b)
+            args[3][0] = b - a
+            args[4][:] = q
+            fn()
+            s = fn.res[0].copy()
+            P = fn.res[1].reshape(NS, NS, order="F").copy()
         if not np.all(np.isfinite(s)):
             raise FloatingPointError("estimator propagation diverged")
         return s, P
@@ -654,12 +676,15 @@ class KalmanEstimator:
         src.rejected += 1
         src.run += 1
         self.reasons[why] = self.reasons.get(why, 0) + 1
-        if src.rejected <= 5 or src.rejected % 100 == 0:
-            # a statistical gate refuses some genuine samples by design (1 in 10^4, more while
-            # the model is off): an attitude one is routine; a refused position is what can end
-            # in "stale telemetry"
-            log.log(logging.INFO if src is self.att else logging.WARNING,
-                    "estimator: sample rejected (%s), %d so far", why, src.rejected)
+        # a statistical gate refuses some genuine samples by design (1 in 10^4, more while the
+        # model is off, e.g. the first second of a mission): single ones are routine (INFO);
+        # positions refused POSITION_RUN_WARNING times in a row are what can end in "stale
+        # telemetry", and are a WARNING
+        persistent = src is self.pos and src.run == POSITION_RUN_WARNING
+        if src.rejected <= 5 or src.rejected % 100 == 0 or persistent:
+            log.log(logging.WARNING if persistent else logging.INFO,
+                    "estimator: sample rejected (%s), %d so far%s", why, src.rejected,
+                    f", {src.run} positions in a row" if persistent else "")
 
     def _restore_before(self, t: float) -> list[_Sample] | None:
         """Restore the latest posterior at or before ``t``; return the samples fused after it

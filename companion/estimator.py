@@ -392,7 +392,6 @@ class KalmanEstimator:
     active: bool = False
     reasons: dict[str, int] = field(default_factory=dict)
     replays: int = 0                     # late samples / wrench events that re-fused the history
-    reinits: dict[str, int] = field(default_factory=dict)   # re-initialisations by source
 
     def __post_init__(self) -> None:
         c = self.cfg
@@ -666,7 +665,6 @@ class KalmanEstimator:
             log.log(logging.INFO if smp.kind == "attitude" else logging.WARNING,
                     "estimator: %d %s samples rejected in a row%s: re-initialised from them",
                     src.run, smp.kind, ": the model lost the attitude" if self.active else "")
-            self.reinits[smp.kind] = self.reinits.get(smp.kind, 0) + 1
             self._init_source(smp, reinit=True)
             ok = True
         self._prune()

@@ -213,7 +213,8 @@ class OutputMonitor:
         """The time a report describes (``at``, the vehicle's stamp on the companion's clock,
         never after its arrival ``now``); None for a report measured before :meth:`arm` (it shows
         the outputs as they were before engage: on a slow link it may arrive after the engage
-        was confirmed, e.g. when parameter answers overtake streamed telemetry)."""
+        was confirmed, e.g. when parameter answers overtake streamed telemetry). A report that
+        is judged counts as evidence at its arrival (the "outputs not reported" silence)."""
         t = now if at is None or not math.isfinite(at) else min(float(at), now)
         if t < self._armed_at - 1e-9:
             return None

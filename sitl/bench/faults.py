@@ -51,6 +51,8 @@ from typing import Any
 
 import numpy as np
 
+from sitl.bench import json_safe
+
 HELP = "companion vs rov-sitl through a fault-injecting proxy (loss, delay, blackout, restart, kill -9); --fuzz N"
 
 GUIDED, MANUAL = 4, 19
@@ -1497,16 +1499,6 @@ def run_fuzz(n: int, seed: int) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------
-def _clean(o: Any) -> Any:
-    """JSON without NaN / Infinity: non-finite numbers become null."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {str(k): _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    return o
-
 
 def _fmt(x: float, unit: str = "") -> str:
     if isinstance(x, float) and math.isnan(x):
@@ -1534,7 +1526,7 @@ def run(args: argparse.Namespace) -> int:
         for k, v in res.items():
             if isinstance(v, dict):
                 print(f"  {k:15s} " + "  ".join(f"{a} {b}" for a, b in v.items()))
-        args.json.write_text(json.dumps(_clean(res), indent=2))
+        args.json.write_text(json.dumps(json_safe(res), indent=2))
         print(f"  wrote {args.json}")
         ok = (res["emulator"]["alive"] and res["emulator"]["answers_after"] and not res["link"]["exceptions"]
               and not res["companion_tick"]["exceptions"] and not res["companion_tick"]["unsafe_pwm"]
@@ -1606,7 +1598,7 @@ def run(args: argparse.Namespace) -> int:
         print_attack_table(attacks)
     payload = {"flight_s": flight, "seed": args.seed, "quick": args.quick,
                "cells": [r.__dict__ for r in results], "attacks": [a.__dict__ for a in attacks]}
-    args.json.write_text(json.dumps(_clean(payload), indent=2))
+    args.json.write_text(json.dumps(json_safe(payload), indent=2))
     print(f"wrote {args.json}")
     return 0 if n_unsafe == 0 and all(a.ok for a in attacks) else 1
 

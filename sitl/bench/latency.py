@@ -50,6 +50,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from companion import cliargs
+from sitl.bench import json_safe
 
 __all__ = ["HELP", "CellSpec", "run_cell", "cells_for", "write_json", "write_png", "CELL_KEYS",
            "DELAYS_MS", "QUICK_DELAYS_MS", "add_arguments", "run"]
@@ -281,8 +282,7 @@ def run_cell(spec: CellSpec) -> dict[str, Any]:
                 active_ticks += 1
                 budget_cut += rep.result is not None and rep.result.status == "time budget"
                 # the truth now against the reference now (x_ref is for now + the lookahead)
-                p_ref = rep.p_ref_now if rep.p_ref_now is not None else rep.x_ref[:3]
-                true_err.append(float(np.linalg.norm(snap.x[:3] - p_ref)))
+                true_err.append(float(np.linalg.norm(snap.x[:3] - rep.p_ref_now)))
                 est_err.append(float(np.linalg.norm(rep.x[:3] - rep.x_ref[:3])))
                 if rep.telemetry_age_ms is not None:
                     ages.append(float(rep.telemetry_age_ms))
@@ -361,17 +361,8 @@ def table(cells: list[dict[str, Any]]) -> str:
 
 def write_json(path: Path, cells: list[dict[str, Any]], **extra: Any) -> None:
     """``{"cells": [...], **extra}``; non-finite numbers are written as null."""
-    def clean(o: Any) -> Any:
-        if isinstance(o, float):
-            return o if math.isfinite(o) else None
-        if isinstance(o, dict):
-            return {str(k): clean(v) for k, v in o.items()}
-        if isinstance(o, (list, tuple)):
-            return [clean(v) for v in o]
-        return o
-
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(clean({"cells": cells, **extra}), indent=2) + "\n")
+    path.write_text(json.dumps(json_safe({"cells": cells, **extra}), indent=2) + "\n")
 
 
 def write_png(path: Path, cells: list[dict[str, Any]], title: str) -> None:

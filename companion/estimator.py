@@ -319,6 +319,15 @@ class _SourceStats:
     last_raw: np.ndarray | None = None
 
 
+_FIX_ROWS = [0, 1, 3, 4, 5]     # LOCAL_POSITION_NED x, y, vx, vy, vz: what a DVL fix gives
+
+
+def held_fix(prev: np.ndarray, z: np.ndarray) -> bool:
+    """``z`` repeats the DVL fix of ``prev`` (x, y and the velocity bit-identical; only z, the
+    pressure sensor, may be new): ArduSub holding the last fix between fixes."""
+    return bool(np.array_equal(prev[_FIX_ROWS], z[_FIX_ROWS]))
+
+
 #: while active, consecutive rejected ATTITUDE samples after which the attitude is taken from
 #: them: fused once per 50 ms tick (TickBatch), two are 0.1 s, well inside telemetry.stale_after
 #: (0.3 s) with 150 ms of link latency already spent; one alone is still refused as an outlier
@@ -353,8 +362,7 @@ class TickBatch:
 
     def position(self, t: float, vals: Any) -> None:
         z = np.asarray(vals, dtype=float).copy()
-        new = self._last_raw is None or not np.array_equal(self._last_raw[[0, 1, 3, 4, 5]],
-                                                           z[[0, 1, 3, 4, 5]])
+        new = self._last_raw is None or not held_fix(self._last_raw, z)
         self._last_raw = z
         if new:
             self._fixes.append((float(t), z))
@@ -764,8 +772,7 @@ class KalmanEstimator:
         prev = self.pos.last_raw
         self.pos.last_raw = z.copy()
         rows = np.arange(6)
-        if prev is not None and self.pos.initialised and np.array_equal(prev[[0, 1, 3, 4, 5]],
-                                                                         z[[0, 1, 3, 4, 5]]):
+        if prev is not None and self.pos.initialised and held_fix(prev, z):
             self.pos.held += 1
             rows = np.array([2])
         return self._fuse(_Sample(float(t_local), "position", z, rows))

@@ -7,8 +7,9 @@ run length, seeds and a master seed; run ``index`` is one closed-loop simulation
 or an existing cluster (``--scheduler tcp://HOST:8786``). Each worker builds or loads the
 controller code once before its first run (``Client.run``), the client writes every finished
 row at once (:class:`sitl.campaign.store.RunStore`), so ``--resume`` continues an interrupted
-campaign without redoing or losing a run. At the end: DIR/runs.parquet, DIR/summary.json,
-DIR/table.txt and the figures.
+campaign without redoing or losing a run. At the end: DIR/runs.parquet, DIR/summary.json
+(failure rates over all runs and over the feasible ones), DIR/table.txt and the figures
+(error_cdf.png, failure_by_axis.png, envelope.png: the pass rate against the current).
 
 Dask and pyarrow come with the ``campaign`` extra; without it the bench says in one line how
 to install it (exit 2).
@@ -149,6 +150,16 @@ def _verdict(r: dict) -> str:
     return f"FAILED ({', '.join(why)})"
 
 
+def _feasible(r: dict) -> str:
+    return f"{'feasible' if r['feasible'] else 'INFEASIBLE'} ({100 * r['thrust_fraction']:.0f}% of the thrust)"
+
+
+def _named(r: dict) -> str:
+    if not r["thruster_named"]:
+        return "no thruster named"
+    return f"thruster {r['thruster_named']} named at {r['thruster_named_t_s']:.2f} s"
+
+
 def _json(x):
     return None if x != x else str(x)
 
@@ -162,7 +173,7 @@ def _run_only(args, camp, indexes: list[int], out: Path) -> int:
               f"p95 {r['p95_error_m']:.4f} m, max after transient "
               f"{r['max_error_after_transient_m']:.4f} m, "
               f"{_verdict(r)}, solver failures {r['solver_failures']}, "
-              f"saturated {r['saturation_s']:.2f} s | {r['trajectory']} {r['sensors']} thruster "
+              f"saturated {r['saturation_s']:.2f} s, {_feasible(r)}, {_named(r)} | {r['trajectory']} {r['sensors']} thruster "
               f"{r['failed_thruster'] or 'none'} delay {r['delay_s']:g} s current "
               f"{r['current_speed_m_s']:.3f} m/s to {r['current_direction_deg']:.1f} deg, "
               f"model error {r['model_error']:.3f}, heading {r['heading_deg']:.1f} deg")

@@ -1,4 +1,10 @@
-"""Campaign report: summary.json, the text table, the worst runs and the figures."""
+"""Campaign report: summary.json, the text table, the worst runs and the figures.
+
+Every failure rate is given twice: over all runs and over the *feasible* runs only (the row's
+``feasible``, :func:`sitl.campaign.sim.feasibility`: the wrench the truth vehicle needs over the
+judged window is within what its working thrusters give), so that a controller is not charged
+for a sea, a model error or a dead motor that no controller could fly through.
+"""
 
 from __future__ import annotations
 
@@ -7,20 +13,25 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["summary", "table", "figures", "axis_bins", "failure_definition", "BINS"]
+from sitl.campaign.spec import RELEASE_REASONS
+
+__all__ = ["summary", "table", "figures", "axis_bins", "failure_definition", "envelope", "BINS"]
 
 BINS = 4        # numeric random axes: failure rate in this many equal-width bins
-RELEASE_REASONS = ("solves", "tilt", "error")   # sitl.campaign.sim.RELEASE_REASONS (no CasADi here)
 
 
 def failure_definition(campaign: dict) -> str:
     """What ``failed`` means in this campaign, in one sentence (summary.json and the table)."""
+    stale, solves, limit, pilot = RELEASE_REASONS
     return (f"failed = diverged (non-finite state) or released after the first "
             f"{campaign['transient_s']:g} s (the start from the offset pose is not judged), at "
-            f"the first of: solves (more than {campaign['max_failed_solves']} failed solves in a "
-            f"row, or one with no plan left: the companion's rule), tilt (roll or pitch beyond "
-            f"{campaign['max_tilt_rad']:g} rad: the companion's limit), error (position error "
-            f"beyond {campaign['release_error_m']:g} m: the pilot takes over)")
+            f"the first of: {stale} (the newest telemetry older than the companion's "
+            f"stale_after), {solves} (more than {campaign['max_failed_solves']} failed solves in "
+            f"a row, or one with no plan left: the companion's rule; or the filter diverged), "
+            f"{limit} (roll or pitch beyond {campaign['max_tilt_rad']:g} rad: the companion's "
+            f"limit), {pilot} (position error beyond {campaign['release_error_m']:g} m: the "
+            f"pilot takes over); feasible = the truth vehicle's wrench along the reference over "
+            f"the judged window is within its working thrusters' T200 bounds")
 QUANTILES = {"p50": 50, "p95": 95, "p99": 99}
 
 
@@ -60,6 +71,14 @@ def _label(name: str, v) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
+def _rates(sel: list[dict]) -> dict:
+    """Runs and failure rate over ``sel``, and the same over its feasible runs."""
+    ok = [r for r in sel if r.get("feasible", True)]
+    return {"runs": len(sel), "failure_rate": (sum(r["failed"] for r in sel) / len(sel)) if sel else None,
+            "feasible_runs": len(ok), "feasible_failed_runs": sum(r["failed"] for r in ok),
+            "feasible_failure_rate": (sum(r["failed"] for r in ok) / len(ok)) if ok else None}
+
+
 def varying_axes(campaign: dict) -> list[dict]:
     return [{"name": n, **a} for n, a in campaign["axes"].items() if a["form"] != "fixed"]
 
@@ -68,14 +87,21 @@ def summary(rows: list[dict], campaign: dict, *, workers: int, wall_s: float,
             command: str, worst: int = 10) -> dict:
     """summary.json: runs, workers, wall_s, failed_runs, failure_definition (what failed means),
     per controller (and preset) mean_error_m quantiles p50/p95/p99/max, failure rate, diverged
-    runs and released runs by reason, failure rate per axis value, the worst runs with
-    the command that reproduces each alone."""
+    runs and released runs by reason, failure rate per axis value (each over all runs and over
+    the feasible runs: module doc), the thruster watch's findings, the worst runs with the
+    command that reproduces each alone."""
     ctrl: dict[str, dict] = {}
     for key in sorted({(r["preset"], r["controller"]) for r in rows}):
         sel = [r for r in rows if (r["preset"], r["controller"]) == key]
         name = key[1] if len({r["preset"] for r in rows}) == 1 else f"{key[0]}/{key[1]}"
-        ctrl[name] = {"runs": len(sel), "failed_runs": sum(r["failed"] for r in sel),
-                      "failure_rate": sum(r["failed"] for r in sel) / len(sel),
+        dead = [r for r in sel if r["failed_thruster"]]
+        ctrl[name] = {**_rates(sel), "failed_runs": sum(r["failed"] for r in sel),
+                      "thruster_named": {"runs_with_a_dead_motor": len(dead),
+                                         "named_right": sum(r.get("thruster_named") == r["failed_thruster"]
+                                                            for r in dead),
+                                         "named_wrong": sum(bool(r.get("thruster_named")) and
+                                                            r.get("thruster_named") != r["failed_thruster"]
+                                                            for r in sel)},
                       "diverged_runs": sum(r["diverged"] for r in sel),
                       "released_by": {k: sum(r["release_reason"] == k for r in sel)
                                       for k in RELEASE_REASONS},
@@ -90,20 +116,22 @@ def summary(rows: list[dict], campaign: dict, *, workers: int, wall_s: float,
             for c in sorted({r["controller"] for r in rows}):
                 s = [r for r in sel if r["controller"] == c]
                 per_axis[axis["name"]].append({
-                    "bin": label, "controller": c, "runs": len(s),
-                    "failure_rate": (sum(r["failed"] for r in s) / len(s)) if s else None,
+                    "bin": label, "controller": c, **_rates(s),
                     "mean_error_p95_m": _q([r["mean_error_m"] for r in s])["p95"]})
     order = sorted(rows, key=lambda r: (-_key(r["max_error_after_transient_m"]),
                                         -_key(r["mean_error_m"])))
     worst_runs = [{**{k: r[k] for k in ("index", "controller", "preset", "mean_error_m",
                                         "max_error_after_transient_m", "failed",
-                                        "release_reason", "release_t_s", "trajectory",
+                                        "release_reason", "release_t_s", "feasible",
+                                        "thrust_fraction", "trajectory",
                                         "sensors", "failed_thruster", "delay_s",
                                         "current_speed_m_s", "current_direction_deg",
                                         "model_error", "heading_deg")},
                    "command": f"{command} --only {r['index']}"} for r in order[:worst]]
     return {"campaign": campaign["name"], "runs": len(rows), "workers": workers,
             "wall_s": wall_s, "failed_runs": sum(r["failed"] for r in rows),
+            "feasible_runs": sum(bool(r.get("feasible", True)) for r in rows),
+            "feasible_failed_runs": sum(bool(r["failed"]) for r in rows if r.get("feasible", True)),
             "failure_definition": failure_definition(campaign),
             "controllers": ctrl, "failure_rate_by_axis": per_axis, "worst_runs": worst_runs}
 
@@ -115,6 +143,10 @@ def _key(x) -> float:
     return float(x)
 
 
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.0f}%"
+
+
 def _f(x) -> str:
     return "-" if x is None else ("inf" if x == math.inf else f"{x:.3f}")
 
@@ -122,24 +154,29 @@ def _f(x) -> str:
 def table(s: dict) -> str:
     """The summary as text: per controller quantiles and failures, per axis the failure rates,
     the worst runs with their commands."""
-    lines = [f"campaign {s['campaign']}: {s['runs']} runs, {s['failed_runs']} failed, "
+    lines = [f"campaign {s['campaign']}: {s['runs']} runs, {s['failed_runs']} failed; "
+             f"{s['feasible_runs']} feasible, {s['feasible_failed_runs']} of them failed; "
              f"{s['workers']} workers, {s['wall_s']:.0f} s",
              s["failure_definition"],
-             f"{'controller':18s} {'runs':>5s} {'failed':>7s} {'mean error p50':>15s} "
-             f"{'p95':>7s} {'p99':>7s} {'max':>7s}  (m)  diverged, released by "
-             + "/".join(RELEASE_REASONS)]
+             f"{'controller':18s} {'runs':>5s} {'failed':>7s} {'feasible: failed':>17s} "
+             f"{'mean error p50':>15s} {'p95':>7s} {'p99':>7s} {'max':>7s}  (m)  diverged, "
+             f"released by " + " / ".join(RELEASE_REASONS) + "; dead motor named right/runs"]
     for name, c in s["controllers"].items():
         q = c["mean_error_m"]
         why = "/".join(str(c["released_by"][k]) for k in RELEASE_REASONS)
-        lines.append(f"{name:18s} {c['runs']:5d} {100 * c['failure_rate']:6.1f}% "
+        feas = f"{_pct(c['feasible_failure_rate'])} of {c['feasible_runs']}"
+        named = c["thruster_named"]
+        lines.append(f"{name:18s} {c['runs']:5d} {_pct(c['failure_rate']):>7s} {feas:>17s} "
                      f"{_f(q['p50']):>15s} {_f(q['p95']):>7s} {_f(q['p99']):>7s} {_f(q['max']):>7s}"
-                     f"       {c['diverged_runs']}, {why}")
+                     f"       {c['diverged_runs']}, {why}; {named['named_right']}/"
+                     f"{named['runs_with_a_dead_motor']}")
     for axis, entries in s["failure_rate_by_axis"].items():
         bins: dict[str, list[str]] = {}
         for e in entries:
             if e["failure_rate"] is not None:
                 bins.setdefault(e["bin"], []).append(
-                    f"{e['controller']} {100 * e['failure_rate']:.0f}%")
+                    f"{e['controller']} {_pct(e['failure_rate'])} "
+                    f"({_pct(e['feasible_failure_rate'])} of {e['feasible_runs']} feasible)")
         lines.append(f"failed by {axis}: " + " | ".join(f"{b}: {', '.join(v)}"
                                                        for b, v in bins.items()))
     lines.append("worst runs (max error after the transient):")
@@ -154,7 +191,8 @@ def table(s: dict) -> str:
 
 
 def figures(out: Path, rows: list[dict], s: dict, campaign: dict) -> list[Path]:
-    """error_cdf.png (mean error per run, one curve per controller) and failure_by_axis.png."""
+    """error_cdf.png (mean error per run, one curve per controller), failure_by_axis.png and
+    envelope.png (:func:`envelope`)."""
     from sitl.bench.figures import DPI, style
 
     files = []
@@ -199,4 +237,73 @@ def figures(out: Path, rows: list[dict], s: dict, campaign: dict) -> list[Path]:
             fig.savefig(p, dpi=DPI)
             plt.close(fig)
             files.append(p)
+        files.append(_envelope_figure(plt, out / "envelope.png", rows, campaign, s["campaign"]))
     return files
+
+
+def _label_of(r: dict, name: str) -> str:
+    return _label(name, r[name])
+
+
+def envelope(rows: list[dict], campaign: dict) -> dict:
+    """The pass rate against the current speed: {(thruster state, sensors): {controller:
+    [(bin label, bin centre m/s, runs, pass rate, feasible runs, pass rate over them)]}}, the
+    bins of the current axis (one bin when it does not vary)."""
+    axis = next((a for a in varying_axes(campaign) if a["name"] == "current_speed_m_s"), None)
+    speeds = [r["current_speed_m_s"] for r in rows]
+    out: dict = {}
+    for key in sorted({(_label_of(r, "failed_thruster"), r["sensors"]) for r in rows}):
+        panel = [r for r in rows if (_label_of(r, "failed_thruster"), r["sensors"]) == key]
+        out[key] = {}
+        for c in sorted({r["controller"] for r in rows}):
+            mine = [r for r in panel if r["controller"] == c]
+            bins = axis_bins(mine, axis) if axis is not None else [
+                (f"{min(speeds):.3g}", mine)]
+            pts = []
+            for label, sel in bins:
+                lo, _, hi = label.partition("-")
+                centre = (float(lo) + float(hi or lo)) / 2 if axis is None or axis["form"] == "uniform" \
+                    else float(label)
+                rates = _rates(sel)
+                pts.append((label, centre, len(sel),
+                            None if rates["failure_rate"] is None else 1.0 - rates["failure_rate"],
+                            rates["feasible_runs"], None if rates["feasible_failure_rate"] is None
+                            else 1.0 - rates["feasible_failure_rate"]))
+            out[key][c] = pts
+    return out
+
+
+def _envelope_figure(plt, path: Path, rows: list[dict], campaign: dict, name: str) -> Path:
+    """envelope.png: :func:`envelope`, one panel per thruster state x sensor profile, one colour
+    per controller (solid: all runs, dashed: the feasible ones)."""
+    from sitl.bench.figures import DPI
+
+    env = envelope(rows, campaign)
+    states = list(dict.fromkeys(k[0] for k in env))
+    sensors = list(dict.fromkeys(k[1] for k in env))
+    fig, grid = plt.subplots(len(states), len(sensors), figsize=(4.2 * len(sensors) + 0.6,
+                                                                 2.8 * len(states) + 0.8),
+                             squeeze=False, sharex=True, sharey=True, layout="constrained")
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, st in enumerate(states):
+        for j, se in enumerate(sensors):
+            ax = grid[i, j]
+            for k, (c, pts) in enumerate(env.get((st, se), {}).items()):
+                col = colours[k % len(colours)]
+                x = [p[1] for p in pts]
+                ax.plot(x, [np.nan if p[3] is None else 100 * p[3] for p in pts], "o-",
+                        color=col, label=c)
+                ax.plot(x, [np.nan if p[5] is None else 100 * p[5] for p in pts], "s--",
+                        color=col, alpha=0.7, label=f"{c}, feasible runs")
+            ax.set_title(f"thruster {st}, {se} sensors", fontsize=10)
+            ax.set_ylim(-5, 105)
+            ax.grid(alpha=0.3)
+            if i == len(states) - 1:
+                ax.set_xlabel("current speed (m/s, bin centre)")
+            if j == 0:
+                ax.set_ylabel("passed (%)")
+    grid[0, 0].legend(loc="lower left", fontsize=8)
+    fig.suptitle(f"{name}: pass rate against the current")
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path

@@ -26,14 +26,36 @@
   ``delay_s`` and one tick (the reply waits for the next tick to be read). As in the service
   before engage, the vehicle streams for :data:`PREROLL_S` at its start pose with the wrench
   unknown;
-- the command: ``command_latency + delay_s`` late, through the thrusters' first-order lag, on a
-  :data:`~sitl.campaign.spec.TIME_STEP_S` grid;
-- a failed thruster: the plant receives ``B diag(alive) B^+ tau`` (the allocator, not told,
-  still asks the dead motor for its share).
+- the actuators as the companion has them (companion/service/flight.py): the vehicle file's
+  eight thrusters at the run's ``battery_v``; a wrench-level preset's wrench goes through the
+  companion's :class:`~companion.thrust.allocation.Allocator` (``wrench_to_pwm``: thrusts
+  within the T200 bounds, integer pulses), a thrust-level preset's thrusts straight to pulses
+  (``thrusts_to_pwm``); the plant receives what the pulses make on the *real* thrusters
+  (``pwm_to_wrench``: the T200 curve, a dead motor gives nothing), ``command_latency +
+  delay_s`` late, through the thrusters' first-order lag, on a
+  :data:`~sitl.campaign.spec.TIME_STEP_S` grid; the filter is fed the wrench the companion
+  believes delivered (flight.py's ``_applied``);
+- a failed thruster as the companion finds it: the companion's own thruster watch
+  (``Flight._watch_thrusters``: :class:`~companion.thrust.health.ThrusterHealth` on the L1's
+  ``sigma_hat``, then ``replan_allocator`` and ``controller.set_failed``) runs every tick on a
+  :class:`~companion.service.flight.Flight` that holds only the allocation (:func:`_watch`);
+  the row has the motor it named (``thruster_named``, 0: none) and when
+  (``thruster_named_t_s``, NaN: never). The plain NMPC has no L1 (``sigma_hat`` is zero), so
+  it never finds one;
+- the L1's interface of the companion (companion/control/controller.py): with a filter, every
+  step gets ``disturbance=`` the filter's estimate, and the L1's bandwidth is set from the
+  measured one-way delay (``set_delay(command_delay(rtt))``), each where the controller has it.
+
+Every row also says whether the run asked for the possible (:func:`feasibility`): the wrench
+the *truth* vehicle needs along the reference, in the current, over the judged window (t >=
+``transient_s``), is checked against the reachable set of its working thrusters at the voltage
+(``feasible``; ``thrust_fraction``, the smallest fraction of the T200 bounds that delivers
+every sample: <= 1 feasible).
 
 With ``estimator: none``, ideal sensors and no delay the loop is step for step that of
-``simulate`` at the same rate (the truth at each tick, the command at once; tests/
-test_campaign.py checks equal metrics): the paper's reference. With a filter the companion's
+``simulate`` at the same rate with the same allocation as its ``actuator`` (the truth at each
+tick, the command at once; tests/sitl/bench/test_campaign.py checks equal metrics): the paper's
+reference. With a filter the companion's
 whole path is flown even on ideal sensors (the filter and the look-ahead are part of what is
 compared). The solver's wall-clock budget is lifted (``max_cpu_time``) so that iteration counts,
 not the machine's load, decide every solve, and nothing reads a clock: the same run gives the
@@ -44,25 +66,32 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import logging
 import math
 import time
 from collections import deque
+from types import SimpleNamespace
 
 import numpy as np
 
 from companion.control.controller import ControllerConfig, TrackingController, load_controller_config
 from companion.service.companion import at_rate
+from companion.service.flight import Counters, Flight
 from companion.estimation.kalman import KalmanEstimator, TickBatch, command_delay, delay_estimate
-from companion.model import NU, NX, Rzyx, Vehicle, load_vehicle
+from companion.model import NU, NX, Rzyx, Vehicle, inverse_dynamics, load_vehicle
 from companion.mission.reference import Trajectory, load_trajectory
+from companion.safety.causes import Cause
+from companion.thrust.allocation import Allocator, pwm_to_wrench, thrusts_to_pwm
+from companion.thrust.thrusters import ThrusterConfig, load_thrusters
 from sitl.world.closed_loop import RunResult, metrics
 from sitl.world.disturbances import Condition
 from sitl.world.plant import Plant, substeps
-from sitl.campaign.spec import MODEL_PARAMETERS, TIME_STEP_S, RunSpec, companion_defaults
+from sitl.campaign.spec import (MODEL_PARAMETERS, RELEASE_REASONS, TIME_STEP_S, RunSpec,
+                                companion_defaults)
 
-__all__ = ["fly", "perturbed", "controller_config", "warm", "PHYSICS_DT", "METRIC_COLUMNS",
-           "RELEASE_REASONS"]
+__all__ = ["fly", "perturbed", "controller_config", "warm", "feasibility", "thrusters",
+           "PHYSICS_DT", "METRIC_COLUMNS", "RELEASE_REASONS", "FEASIBILITY_HZ"]
 
 PHYSICS_DT = 0.0025
 #: s the vehicle streams telemetry before the run (engage): the filter's first samples
@@ -73,9 +102,12 @@ METRIC_COLUMNS = ["mean_error_m", "p95_error_m", "max_error_m", "final_error_m",
                   "mean_error_after_transient_m", "max_error_after_transient_m",
                   "diverged", "released", "release_reason", "release_t_s", "failed",
                   "solver_failures", "saturation_s", "tau_abs_max", "solve_ms_median",
-                  "tilt_max_rad", "estimator_rejected", "estimator_diverged"]
-#: release reasons in priority order (ties at one instant): see sitl.campaign.spec
-RELEASE_REASONS = ("solves", "tilt", "error")
+                  "tilt_max_rad", "estimator_rejected", "estimator_diverged",
+                  "thruster_named", "thruster_named_t_s", "feasible", "thrust_fraction", "rtt_s"]
+#: samples per second of the judged window checked for feasibility (:func:`feasibility`)
+FEASIBILITY_HZ = 20.0
+#: ``thrust_fraction`` at or below this is feasible (the LP's tolerance)
+FEASIBLE_FRACTION = 1.0 + 1e-6
 
 
 @functools.lru_cache(maxsize=None)
@@ -110,14 +142,85 @@ def _profile(name: str):
 
 
 @functools.lru_cache(maxsize=None)
-def _thruster_map(failed: int) -> np.ndarray:
-    """6 x 6: the wrench the plant gets for a commanded wrench when motor ``failed`` is dead."""
-    from companion.thrust.thrusters import allocation_matrix
-    from companion.thrust.thrusters import load_thrusters
-    B = allocation_matrix(load_thrusters())
-    alive = np.ones(B.shape[1])
-    alive[failed - 1] = 0.0
-    return B @ np.diag(alive) @ np.linalg.pinv(B)
+def thrusters(battery_v: float) -> ThrusterConfig:
+    """The thrusters of the vehicle file config/companion.yaml names, at ``battery_v`` (V)."""
+    return dataclasses.replace(load_thrusters(_companion().vehicle), voltage=float(battery_v))
+
+
+@functools.lru_cache(maxsize=None)
+def _allocator(battery_v: float) -> Allocator:
+    """The companion's allocation at preflight (companion.service.companion ``preflight``): the
+    vehicle's thrusters with its MOT_n_DIRECTION (the vehicle file's: the emulator's)."""
+    cfg = thrusters(battery_v)
+    return Allocator(cfg.with_directions(cfg.motor_directions))
+
+
+def _watch(battery_v: float, rate_hz: float, ctrl: TrackingController) -> Flight:
+    """A :class:`Flight` with only what its thruster watch reads (``_watch_thrusters``): the
+    allocation and the health adopted as at preflight (``adopt``), the controller, and a
+    session whose setup has the motor directions. No output: the watch judges, the run acts."""
+    cfg = thrusters(battery_v)
+    session = SimpleNamespace(setup=SimpleNamespace(motor_directions=cfg.motor_directions))
+    flight = Flight(dataclasses.replace(_companion(), rate_hz=rate_hz), _vehicle(), cfg, session,
+                    Counters())
+    flight.adopt(None, _allocator(battery_v))
+    flight.controller = ctrl
+    return flight
+
+
+def feasibility(spec: RunSpec) -> tuple[bool, float]:
+    """(feasible, thrust_fraction) of ``spec``: the wrench ``tau_k`` the truth vehicle (its model
+    error) needs to follow the reference exactly in the run's current, its inverse dynamics
+    (``companion.model.inverse_dynamics``) at :data:`FEASIBILITY_HZ` samples of the judged
+    window ``transient_s <= t <= duration_s``, against the working thrusters at ``battery_v``
+    (the dead motor gives nothing). ``thrust_fraction`` is the smallest ``u`` for which thrusts
+    ``f_k`` with ``B f_k = tau_k`` and ``u lower <= f_k <= u upper`` exist for every sample (one
+    linear programme, HiGHS): feasible when ``u <= 1`` (inf when some sample is outside the
+    alive columns' span). No judged sample: (True, 0)."""
+    return _feasibility(spec.trajectory, spec.model_factors, _current(spec), spec.failed_thruster,
+                        spec.failure_t_s, spec.battery_v, spec.transient_s, spec.duration_s)
+
+
+@functools.lru_cache(maxsize=256)
+def _feasibility(trajectory: str, factors: tuple[float, ...], vc: tuple[float, float, float],
+                 failed: int, failure_t: float, battery_v: float, t0: float, t1: float
+                 ) -> tuple[bool, float]:
+    import scipy.sparse as sp
+    from scipy.optimize import linprog
+
+    ts = np.arange(math.ceil(t0 * FEASIBILITY_HZ - 1e-9), math.floor(t1 * FEASIBILITY_HZ + 1e-9) + 1
+                   ) / FEASIBILITY_HZ
+    if ts.size == 0:
+        return True, 0.0
+    x_ref, nu_dot = _trajectory(trajectory).state(ts)
+    tau_id = inverse_dynamics(perturbed(_vehicle(), factors)).map(ts.size)
+    tau = np.array(tau_id(x_ref.T, nu_dot.T, np.array(vc)), dtype=float).T   # (n, 6)
+    cfg = thrusters(battery_v)
+    healthy = Allocator(cfg, compiled=False)
+    dead = Allocator(cfg.with_failed(set(cfg.failed) | {failed}), compiled=False) if failed else healthy
+    B = healthy.B
+    after = (ts >= failure_t - 1e-9)[:, None]
+    lo = np.where(after, dead.lower, healthy.lower)        # (n, m): each sample's bounds
+    hi = np.where(after, dead.upper, healthy.upper)
+    n, m = ts.size, B.shape[1]
+    # variables [f_1 .. f_n (m each), u]: min u, B f_k = tau_k, f_k - u hi <= 0, u lo - f_k <= 0
+    eye = sp.identity(n * m, format="csr")
+    col_hi = sp.csr_matrix(-hi.reshape(-1, 1))
+    col_lo = sp.csr_matrix(lo.reshape(-1, 1))
+    A_ub = sp.vstack([sp.hstack([eye, col_hi]), sp.hstack([-eye, col_lo])], format="csr")
+    A_eq = sp.hstack([sp.block_diag([B] * n), sp.csr_matrix((6 * n, 1))], format="csr")
+    c = np.zeros(n * m + 1)
+    c[-1] = 1.0
+    res = linprog(c, A_ub=A_ub, b_ub=np.zeros(2 * n * m), A_eq=A_eq, b_eq=tau.ravel(),
+                  bounds=[(None, None)] * (n * m) + [(0.0, None)], method="highs")
+    u = float(res.x[-1]) if res.status == 0 else math.inf
+    return u <= FEASIBLE_FRACTION, u
+
+
+def _current(spec: RunSpec) -> tuple[float, float, float]:
+    """The run's water velocity, earth frame (m/s)."""
+    a = math.radians(spec.current_direction_deg)
+    return (spec.current_speed_m_s * math.cos(a), spec.current_speed_m_s * math.sin(a), 0.0)
 
 
 @functools.lru_cache(maxsize=None)
@@ -181,6 +284,8 @@ class _Streams:
         self.dropout_until = -math.inf
         self.queues: dict[str, deque] = {"attitude": deque(), "position": deque()}
         self.last_arrival = {"attitude": -math.inf, "position": -math.inf}
+        #: the stamp of the newest message read of each stream (its age: stale_after)
+        self.newest = {"attitude": -math.inf, "position": -math.inf}
 
     def _send(self, kind: str, t: float, vals: np.ndarray) -> None:
         jit = self.rng.uniform(0.0, self.p.jitter_s) if self.p.jitter_s > 0 else 0.0
@@ -221,6 +326,8 @@ class _Streams:
         q, out = self.queues[kind], []
         while q and q[0].arrival <= now + 1e-12:
             out.append(q.popleft())
+        if out:
+            self.newest[kind] = max(self.newest[kind], out[-1].t)
         return out
 
 
@@ -243,16 +350,24 @@ def _plain(spec: RunSpec, profile) -> bool:
         profile == type(profile)(name=profile.name)
 
 
+#: loggers kept at ERROR during a run: the row counts or names what they would say
+_QUIET = ("companion.estimation.kalman", "companion.thrust.health", "companion.service",
+          "companion.control.controller")
+
+
 def fly(spec: RunSpec) -> dict:
-    """:func:`_fly` with the filter's per-sample warnings kept out of the worker's log (a
-    campaign has thousands of runs: the row counts them, ``estimator_rejected``)."""
-    est_log = logging.getLogger("companion.estimation.kalman")
-    level = est_log.level
-    est_log.setLevel(logging.ERROR)
+    """:func:`_fly` with the filter's per-sample warnings and the thruster watch's lines kept out
+    of the worker's log (a campaign has thousands of runs: the row counts them,
+    ``estimator_rejected``, ``thruster_named``)."""
+    logs = [logging.getLogger(name) for name in _QUIET]
+    levels = [lg.level for lg in logs]
+    for lg in logs:
+        lg.setLevel(logging.ERROR)
     try:
         return _fly(spec)
     finally:
-        est_log.setLevel(level)
+        for lg, level in zip(logs, levels):
+            lg.setLevel(level)
 
 
 def _fly(spec: RunSpec) -> dict:
@@ -260,15 +375,15 @@ def _fly(spec: RunSpec) -> dict:
     ``wall_s``. Never raises for a bad run: a non-finite plant is ``diverged``. ``failed`` =
     ``diverged`` or ``released``; ``release_reason`` is the first of :data:`RELEASE_REASONS` to
     happen (spec module doc), at ``release_t_s`` (the whole run is flown and measured anyway).
-    A pure function of ``spec``: no clock, no state carried between runs (except compiled code)."""
+    A pure function of ``spec``: no clock, no state carried between runs (except compiled code
+    and the controller, whose thrusters and failed motors are set again at the start)."""
     t_wall = time.perf_counter()
     cfg = controller_config(spec.preset, spec.rate_hz)
     dt = cfg.control_dt
     steps = int(round(spec.duration_s / dt))
     nominal = _vehicle()
     traj = _trajectory(spec.trajectory)
-    a = math.radians(spec.current_direction_deg)
-    vc = (spec.current_speed_m_s * math.cos(a), spec.current_speed_m_s * math.sin(a), 0.0)
+    vc = _current(spec)
     cond = Condition("campaign", "current", vc) if spec.current_speed_m_s > 0 else Condition("none")
     eta0 = np.array(traj.eta0, dtype=float)
     if math.isfinite(spec.heading_deg):
@@ -296,11 +411,18 @@ def _fly(spec: RunSpec) -> dict:
         batch = TickBatch()
     cmd_lat = int(round((profile.command_latency_s + spec.delay_s) / h))
     cmd_queue: deque = deque([np.zeros(NU)] * cmd_lat)
+    tau_max = np.array(cfg.nmpc.tau_max)
     T = profile.thruster_time_constant_s
     lag = 1.0 if T <= 0 else 1.0 - math.exp(-h / T)
-    tmap = _thruster_map(spec.failed_thruster) if spec.failed_thruster else None
+    # the real thrusters: the dead motor gives no thrust whatever it is sent
+    # (healthy, after the failure): the dead motor gives no thrust from failure_t_s on
+    healthy = thrusters(spec.battery_v)
+    dead = healthy.with_failed(set(healthy.failed) | {spec.failed_thruster}) \
+        if spec.failed_thruster else healthy
 
     ctrl = _controller(spec.preset, spec.rate_hz, spec.trajectory, spec.controller == "l1_nmpc")
+    watch = _watch(spec.battery_v, spec.rate_hz, ctrl)
+    with_disturbance = kf is not None and "disturbance" in inspect.signature(ctrl.step).parameters
     plant = Plant(perturbed(nominal, spec.model_factors), cond, physics_dt=PHYSICS_DT,
                   seed=spec.noise_seed, x0=x0)
     latest = {"attitude": None, "position": None}
@@ -342,9 +464,13 @@ def _fly(spec: RunSpec) -> dict:
     status: list[str] = []
     X[0] = plant.x
     applied = np.zeros(NU)
+    saturated = np.zeros(steps, dtype=bool)
+    stale = np.zeros(steps, dtype=bool)
+    stale_after = comp.stale_after
     in_a_row = 0
     t_solves = math.inf          # the companion's solver release (spec module doc)
     t_lost = math.inf            # the filter's propagation diverged: neutral from then on
+    named = (0, math.nan)        # the motor the thruster watch named, and when
     for k in range(steps):
         if t_lost == math.inf:
             try:
@@ -353,14 +479,25 @@ def _fly(spec: RunSpec) -> dict:
                 t_lost = float(t[k])
                 failures.append(t_lost)
                 status.append("estimator diverged")
+        if streams is not None:
+            ages = [float(t[k]) - streams.newest[kind] for kind in ("attitude", "position")]
+            stale[k] = max(ages) >= stale_after
         if t_lost < math.inf:
             tau_hist[k] = 0.0
             r = None
         else:
             if k == 0:
                 ctrl.reset(x)
+                # as the mission's start (flight.py): the vehicle's thrusters, none failed yet
+                ctrl.set_thrusters(watch.allocator.cfg)
+                if hasattr(ctrl, "set_delay"):
+                    ctrl.set_delay(command_delay(rtt))
             t_ctrl = float(t[k]) + lookahead
-            r = ctrl.step(t_ctrl, x)
+            if with_disturbance:
+                d = kf.disturbance
+                r = ctrl.step(t_ctrl, x, disturbance=d() if callable(d) else d)
+            else:
+                r = ctrl.step(t_ctrl, x)
         if r is None:
             pass
         elif r.solved:
@@ -377,8 +514,24 @@ def _fly(spec: RunSpec) -> dict:
                 in_a_row = 0
         tau = np.zeros(NU) if r is None else r.tau
         tau_hist[k] = tau
+        real_tau = delivered = np.zeros(NU)     # neutral (1500 us x 8) gives exactly 0
+        if r is not None and np.all(np.isfinite(r.tau)):
+            # flight.py's tick: the thruster watch, then the allocation to pulses
+            watch._watch_thrusters(float(t[k]), r)
+            if watch.health.failures and not named[0]:
+                named = (watch.health.failures[0].motor, watch.health.failures[0].t)
+            if r.f is not None:        # a thrust-level preset: PWM straight from its thrusts
+                pwm, delivered = thrusts_to_pwm(r.f, ctrl.thrusters)
+                lo, hi = ctrl.allocator.lower, ctrl.allocator.upper
+                saturated[k] = bool(np.any((r.f <= lo + 1e-9) & (lo < 0)) or
+                                    np.any((r.f >= hi - 1e-9) & (hi > 0)))
+            else:
+                pwm, delivered = watch.allocator.wrench_to_pwm(r.tau)
+                saturated[k] = watch.allocator.last_bounded or bool(
+                    np.any(np.abs(r.tau) >= tau_max * (1.0 - 1e-6)))
+            real_tau = pwm_to_wrench(pwm, dead if t[k] >= spec.failure_t_s - 1e-9 else healthy)
         if kf is not None and r is not None:
-            kf.on_wrench(float(t[k]), tau, delay=command_delay(rtt))
+            kf.on_wrench(float(t[k]), delivered, delay=command_delay(rtt))
         for j in range(fine):
             n = k * fine + j
             if streams is not None:
@@ -386,12 +539,13 @@ def _fly(spec: RunSpec) -> dict:
                     streams.attitude(n * h, plant.x)
                 if n % pos_every == 0:
                     streams.position(n * h, plant.x, pos_every * h)
-            cmd = tau
+            cmd = real_tau
             if cmd_lat:
-                cmd_queue.append(tau)
+                cmd_queue.append(real_tau)
                 cmd = cmd_queue.popleft()
+            # the lag of each thruster's thrust, on B f (linear: the same)
             applied = cmd if lag == 1.0 else applied + lag * (cmd - applied)
-            plant.advance(applied if tmap is None else tmap @ applied, h)
+            plant.advance(applied, h)
         X[k + 1] = plant.x
         if not np.all(np.isfinite(X[k + 1])):
             X[k + 1:] = np.nan
@@ -411,14 +565,16 @@ def _fly(spec: RunSpec) -> dict:
     with np.errstate(invalid="ignore"):           # NaN after a divergence compares False
         t_tilt = _first(t, judged & (tilt > spec.max_tilt_rad))
         t_error = _first(t, judged & (e > spec.release_error_m))
-    # a diverged filter is the companion's own release, counted with the solver's (the report
-    # knows three reasons); status names it; judged from the end of the transient like the rest
+    t_stale = _first(t[:-1], judged[:-1] & stale)
+    # a diverged filter is the service's tick error: a controller failure, as the solver's (the
+    # row's estimator_diverged and status tell them apart); judged from the end of the transient
     t_solves = min(t_solves, max(t_lost, spec.transient_s))
-    t_release, first = min(zip((t_solves, t_tilt, t_error), range(len(RELEASE_REASONS))))
+    when = {Cause.STALE_TELEMETRY: t_stale, Cause.CONTROLLER_FAILURE: t_solves,
+            Cause.LIMIT: t_tilt, Cause.PILOT_STICK_INPUT: t_error}
+    t_release, first = min((when[c], i) for i, c in enumerate(RELEASE_REASONS))
     reason = RELEASE_REASONS[first]
     released = t_release < math.inf
-    tau_max = np.array(cfg.nmpc.tau_max)
-    saturated = np.any(np.abs(tau_hist) >= tau_max * (1.0 - 1e-6), axis=1)
+    feasible, fraction = feasibility(spec)
     row = spec.inputs()
     row.update(
         mean_error_m=m["mean_error_m"],
@@ -434,5 +590,7 @@ def _fly(spec: RunSpec) -> dict:
         tau_abs_max=m["tau_abs_max"], solve_ms_median=m["solve_ms_median"],
         tilt_max_rad=float(np.max(tilt)) if finite else math.inf,
         estimator_rejected=kf.rejected if kf is not None else 0,
+        thruster_named=named[0], thruster_named_t_s=named[1],
+        feasible=feasible, thrust_fraction=fraction, rtt_s=rtt,
         wall_s=time.perf_counter() - t_wall)
     return row

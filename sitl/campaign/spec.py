@@ -15,7 +15,7 @@ Each axis is written in one of four forms::
     current_speed_m_s: {uniform: [0, 1]} # drawn per run, uniform in [lo, hi] (numeric axes)
     failed_thruster: {choice: [none, 1, 8]}  # drawn per run, each value equally likely
 
-Two axes say how the companion is flown rather than what it meets; their defaults are what
+Three axes say how the companion is flown rather than what it meets; their defaults are what
 config/companion.yaml says (:func:`companion_defaults`):
 
 - ``estimator``: ``none`` (the latest gated samples as they are), ``kalman`` (the Kalman filter
@@ -24,7 +24,10 @@ config/companion.yaml says (:func:`companion_defaults`):
   filter without the look-ahead: ``compensate_delay: false``);
 - ``rate_hz``: the companion's control rate (``loop.rate_hz``); each preset's ``nmpc.dt`` must be
   a whole number of its periods and the period a whole number of :data:`TIME_STEP_S` (fixed or
-  grid / choice values only).
+  grid / choice values only);
+- ``battery_v``: the battery voltage the T200 curve is taken at, for the allocation's thrust
+  bounds and the thrusters' real ones (default the vehicle file's ``battery.voltage``, the file
+  companion.yaml names; within the curve's published range).
 
 What counts as a failed run (the ``failed`` column, :func:`sitl.campaign.sim.fly`): the plant
 diverged (non-finite state), or the run was *released*, for the first of these reasons to happen
@@ -32,13 +35,22 @@ at or after ``transient_s`` (``release_reason``, at ``release_t_s``; the start f
 trajectory's offset pose ``eta0`` is flown but not judged: on the vehicle a relative mission
 starts where the vehicle is):
 
-- ``solves``: more than ``max_failed_solves`` failed solves in a row, or a failed solve with no
-  previous plan to fly (the companion's own rule, ``controller.max_failed_solves``); also a
-  Kalman filter whose prediction diverged (the service's tick error: neutral and release; the
-  row's ``estimator_diverged``);
-- ``tilt``: roll or pitch beyond ``max_tilt_rad`` (the companion's ``limits.max_tilt``);
-- ``error``: a position error beyond ``release_error_m`` (the pilot takes over: the companion
-  itself has no such rule, it is the campaign's criterion).
+- ``controller failure`` (:attr:`Cause.CONTROLLER_FAILURE`): more than ``max_failed_solves``
+  failed solves in a row, or a failed solve with no previous plan to fly (the companion's own
+  rule, ``controller.max_failed_solves``); also a Kalman filter whose prediction diverged (the
+  service's tick error: neutral and release; the row's ``estimator_diverged``);
+- ``stale telemetry`` (:attr:`Cause.STALE_TELEMETRY`): the newest ATTITUDE or
+  LOCAL_POSITION_NED read is older than companion.yaml's ``telemetry.stale_after`` (a long
+  ``delay_s``);
+- ``limit`` (:attr:`Cause.LIMIT`): roll or pitch beyond ``max_tilt_rad`` (the companion's
+  ``limits.max_tilt``; the only limit the campaign checks);
+- ``pilot stick input`` (:attr:`Cause.PILOT_STICK_INPUT`): a position error beyond
+  ``release_error_m``, where the pilot takes over (the companion itself has no such rule, it is
+  the campaign's criterion).
+
+The values are the companion's :class:`~companion.safety.causes.Cause` values, in the order its
+supervisor picks the first of them at one instant (:data:`RELEASE_REASONS`); the pilot, who
+needs time to react, comes last.
 
 Errors are one-line :class:`~companion.config.ConfigError` s naming the file and the field.
 """
@@ -57,10 +69,11 @@ from typing import Any
 import numpy as np
 
 from companion.config import ConfigError, Section, read_yaml
+from companion.safety.causes import Cause
 
 __all__ = ["AXES", "CONTROLLERS", "Axis", "Campaign", "RunSpec", "load_campaign", "run_spec",
            "parse_only", "MODEL_PARAMETERS", "MAX_FAILED_SOLVES", "MAX_TILT_RAD", "ESTIMATORS",
-           "TIME_STEP_S", "companion_defaults"]
+           "TIME_STEP_S", "companion_defaults", "RELEASE_REASONS"]
 
 #: the controllers a campaign compares (use_l1 False / True)
 CONTROLLERS = ("nmpc", "l1_nmpc")
@@ -75,17 +88,24 @@ MAX_TILT_RAD = 1.0
 ESTIMATORS = ("none", "kalman", "kalman_no_lookahead")
 #: the campaign's time grid off the plain path (s): latencies, telemetry streams, thruster lag
 TIME_STEP_S = 0.005
+#: release reasons (the row's ``release_reason``), in the order the first at one instant is
+#: named: the companion supervisor's order (tests check it), then the pilot (module doc)
+RELEASE_REASONS = (Cause.STALE_TELEMETRY.value, Cause.CONTROLLER_FAILURE.value, Cause.LIMIT.value,
+                   Cause.PILOT_STICK_INPUT.value)
 
 
 @functools.lru_cache(maxsize=None)
 def companion_defaults() -> dict[str, Any]:
-    """The ``estimator`` and ``rate_hz`` a campaign flies unless it says otherwise: config/
-    companion.yaml's ``estimator.filter`` + ``estimator.compensate_delay`` and ``loop.rate_hz``."""
+    """The ``estimator``, ``rate_hz`` and ``battery_v`` a campaign flies unless it says
+    otherwise: config/companion.yaml's ``estimator.filter`` + ``estimator.compensate_delay``,
+    ``loop.rate_hz`` and the battery voltage of the vehicle file it names."""
     from companion.service.settings import load_companion_config
+    from companion.thrust.thrusters import load_thrusters
     cfg = load_companion_config()
     est = "none" if cfg.state_filter != "kalman" else (
         "kalman" if cfg.compensate_delay else "kalman_no_lookahead")
-    return {"estimator": est, "rate_hz": float(cfg.rate_hz)}
+    return {"estimator": est, "rate_hz": float(cfg.rate_hz),
+            "battery_v": float(load_thrusters(cfg.vehicle).voltage)}
 
 
 @dataclass(frozen=True)
@@ -101,7 +121,7 @@ class AxisDef:
 AXES: dict[str, AxisDef] = {
     "trajectory": AxisDef("name", default="sine", help="reference of config/scenarios/trajectories.yaml"),
     "sensors": AxisDef("name", default="ideal", help="sensor profile of config/sitl.yaml sensors.profiles"),
-    "failed_thruster": AxisDef("thruster", default="none", help="motor giving no thrust (the controller is not told)"),
+    "failed_thruster": AxisDef("thruster", default="none", help="motor giving no thrust (found as the companion finds it)"),
     "delay_s": AxisDef("number", 0.0, 1.0, 0.0, "extra one-way link delay, added to the profile's (s)"),
     "current_speed_m_s": AxisDef("number", 0.0, 2.0, 0.0, "horizontal water current speed (m/s)"),
     "current_direction_deg": AxisDef("number", -360.0, 360.0, 0.0, "direction the current flows to, from north (deg)"),
@@ -111,6 +131,11 @@ AXES: dict[str, AxisDef] = {
     "estimator": AxisDef("name", default="companion", help="none | kalman | kalman_no_lookahead (module doc); "
                                                           "default config/companion.yaml's"),
     "rate_hz": AxisDef("number", 1.0, 200.0, "companion", "control rate (Hz); default companion.yaml loop.rate_hz"),
+    "failure_t_s": AxisDef("number", 0.0, 3600.0, 0.0, "when the failed thruster stops (s from the "
+                                                       "start; 0: dead from the start)"),
+    # the range is the T200 curve's published one, checked in load_campaign (_check_voltage)
+    "battery_v": AxisDef("number", 0.0, math.inf, "companion", "battery voltage (V) of the thrust "
+                                                               "bounds; default the vehicle file's"),
 }
 
 
@@ -185,6 +210,8 @@ class RunSpec:
     heading_deg: float                # nan: the trajectory's own
     estimator: str                    # one of ESTIMATORS
     rate_hz: float                    # the companion's control rate
+    battery_v: float                  # the T200 curve's voltage (thrust bounds)
+    failure_t_s: float                # when failed_thruster stops giving thrust (s)
     model_factors: tuple[float, ...]  # one per MODEL_PARAMETERS
     noise_seed: int
     duration_s: float
@@ -283,6 +310,7 @@ def load_campaign(path: str | os.PathLike[str]) -> Campaign:
             axes.append(Axis(name, "fixed", (_value(axes_sec, name, default, "")
                                              if default is not None else math.nan,)))
     _check_rates(axes_sec, axes[list(AXES).index("rate_hz")], presets)
+    _check_voltage(axes_sec, axes[list(AXES).index("battery_v")])
     duration = root.number("duration_s", 0.0, 3600.0, lo_open=True)
     transient = root.number("transient_s", 0.0, 3600.0, 5.0)
     camp = Campaign(
@@ -319,6 +347,18 @@ def _check_rates(sec: Section, axis: Axis, presets: tuple[str, ...]) -> None:
                                           f"whole multiple of the period {period:g} s")
 
 
+def _check_voltage(sec: Section, axis: Axis) -> None:
+    """Every battery voltage must lie in the vehicle's T200 curve's published range."""
+    from companion.service.settings import load_companion_config
+    from companion.thrust.thrusters import T200Curve, load_thrusters
+
+    lo, hi = T200Curve.voltage_range(load_thrusters(load_companion_config().vehicle).curve_path)
+    for v in axis.values:
+        if not lo <= v <= hi:
+            raise sec.fail("battery_v", f"= {v:g}: must be a number in [{lo:g}, {hi:g}] (the "
+                                        f"T200 curve's published range)")
+
+
 def run_spec(c: Campaign, index: int) -> RunSpec:
     """The run ``index`` (0 .. runs-1) of ``c``: a pure function of the campaign and the index."""
     if not 0 <= index < c.runs:
@@ -349,7 +389,9 @@ def run_spec(c: Campaign, index: int) -> RunSpec:
                    current_speed_m_s=float(v["current_speed_m_s"]),
                    current_direction_deg=float(v["current_direction_deg"]), model_error=e,
                    heading_deg=float(v["heading_deg"]), estimator=str(v["estimator"]),
-                   rate_hz=float(v["rate_hz"]), model_factors=factors,
+                   rate_hz=float(v["rate_hz"]), battery_v=float(v["battery_v"]),
+                   failure_t_s=float(v["failure_t_s"]),
+                   model_factors=factors,
                    noise_seed=noise_seed, duration_s=c.duration_s,
                    release_error_m=c.release_error_m, transient_s=c.transient_s,
                    max_failed_solves=c.max_failed_solves, max_tilt_rad=c.max_tilt_rad)

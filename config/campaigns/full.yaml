@@ -4,6 +4,10 @@
 # companion.yaml's loop.rate_hz (rate_hz not set: 20 Hz). Drawn over the companion's working range: 0-0.15 s extra delay each way (link.
 # max_rtt 0.4 s), 0-0.8 m/s of current, failed thruster none / 1 / 5, both sensor profiles.
 # Cost: ~0.7 s CPU a run (20 runs measured), the whole campaign ~12-15 min on 1 worker.
+# Flown through the companion's allocation at the vehicle file's 16 V (battery_v); each row says
+# whether the run was feasible (the truth vehicle's wrench within its working thrusters).
+# Measured after (--only 0-1007/12, the nmpc rows): 53/84 failed, 34/64 of the feasible ones;
+# before (the +-50 box, B diag(alive) B+ tau): 56/84.
 # Where it breaks (a 41-run slice, --only 0-1007/25): 10/21 ideal-sensor and 15/20 realistic runs
 # failed: on realistic sensors 7/8 runs with a dead vertical thruster (5) and, of the others,
 # all 8 with a current above ~0.35 m/s (the 4 below pass, at delays up to 0.13 s): the filter
@@ -21,7 +25,8 @@ release_error_m: 1.0
 axes:
   trajectory: {grid: [sine, helix]}
   sensors: {grid: [ideal, realistic]}
-  failed_thruster: {grid: [none, 1, 5]}   # intact, a horizontal and a vertical motor dead (not told)
+  failed_thruster: {grid: [none, 1, 5]}   # intact, a horizontal and a vertical motor dead
+  failure_t_s: 0                          # dead from the start: the companion's watch cannot name it
   delay_s: {uniform: [0.0, 0.15]}         # one way, on top of the profile's: the companion's range
   current_speed_m_s: {uniform: [0.0, 0.8]}
   current_direction_deg: {uniform: [0, 360]}

@@ -5,6 +5,8 @@
 # delay each way, 0-0.8 m/s of current, failed thruster none / 1 / 5, both sensor profiles.
 # Measured: 26/48 failed (13 per controller; 20/24 realistic), mostly a current above ~0.4 m/s
 # or a dead thruster 5; the same file on the raw samples at 200 Hz (before): 36/48.
+# Through the companion's allocation at 16 V with its thruster watch: 25/48 (l1_nmpc 13, nmpc
+# 12), every run feasible; a motor dead from the start is never named (failure_t_s: 0).
 name: quick
 master_seed: 16
 duration_s: 10
@@ -17,6 +19,7 @@ axes:
   trajectory: sine
   sensors: {grid: [ideal, realistic]}
   failed_thruster: {choice: [none, none, 1, 5]}   # repeated values weigh more: half the runs intact
+  failure_t_s: 0                                  # dead from the start (fixed: draws nothing)
   delay_s: {choice: [0.0, 0.05, 0.1, 0.15]}
   current_speed_m_s: {uniform: [0.0, 0.8]}
   current_direction_deg: {uniform: [0, 360]}

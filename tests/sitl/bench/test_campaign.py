@@ -14,6 +14,7 @@ pytest.importorskip("dask.distributed")
 pytest.importorskip("pyarrow")
 
 from companion.config import ConfigError  # noqa: E402
+from companion.safety.causes import Cause  # noqa: E402
 from sitl.bench import cli  # noqa: E402
 from sitl.campaign.spec import load_campaign, parse_only, run_spec  # noqa: E402
 
@@ -137,10 +138,12 @@ def test_run_spec_is_a_function_of_file_and_index(tiny: Path) -> None:
 
 @pytest.mark.integration
 def test_fly_without_effects_matches_closed_loop_simulate() -> None:
-    """No sensors, delay, failure or model error: the campaign's loop is simulate()'s."""
+    """No sensors, delay, failure or model error: the campaign's loop is simulate()'s with the
+    companion's allocation to pulses as its actuator."""
     from companion.model import load_vehicle
     from companion.mission.reference import load_trajectory
-    from sitl.campaign.sim import controller_config, fly
+    from companion.thrust.allocation import pwm_to_wrench
+    from sitl.campaign.sim import _allocator, controller_config, fly, thrusters
     from sitl.world.closed_loop import simulate
     from sitl.world.disturbances import Condition
 
@@ -150,14 +153,16 @@ def test_fly_without_effects_matches_closed_loop_simulate() -> None:
                             current_direction_deg=90.0, heading_deg=math.nan, duration_s=1.0,
                             estimator="none")
     row = fly(s)
+    alloc, cfg = _allocator(s.battery_v), thrusters(s.battery_v)
     res = simulate(load_vehicle(), controller_config("realtime", s.rate_hz), load_trajectory("sine"),
                    Condition("c", "current", (0.5 * math.cos(math.pi / 2), 0.5, 0.0)),
-                   use_l1=True, duration=1.0, seed=s.noise_seed)
+                   use_l1=True, duration=1.0, seed=s.noise_seed,
+                   actuator=lambda t, r: pwm_to_wrench(alloc.wrench_to_pwm(r.tau)[0], cfg))
     assert row["mean_error_m"] == res.metrics["mean_error_m"]
     assert row["max_error_m"] == res.metrics["max_error_m"]
     # and each effect changes the run
     for change in ({"failed_thruster": 5}, {"sensors": "realistic"}, {"delay_s": 0.1},
-                   {"estimator": "kalman"}, {"rate_hz": 40.0}):
+                   {"estimator": "kalman"}, {"rate_hz": 40.0}, {"battery_v": 10.0}):
         assert fly(dataclasses.replace(s, **change))["mean_error_m"] != row["mean_error_m"]
 
 
@@ -311,12 +316,13 @@ def test_release_reason_is_the_first_rule_broken_after_the_transient() -> None:
     tilt = fly(s)
     assert tilt["tilt_max_rad"] > 0.05
     assert (tilt["failed"], tilt["released"], tilt["diverged"]) == (True, True, False)
-    assert tilt["release_reason"] == "tilt" and 0.0 < tilt["release_t_s"] < 0.5
+    assert tilt["release_reason"] == Cause.LIMIT and 0.0 < tilt["release_t_s"] < 0.5
     error = fly(dataclasses.replace(s, max_tilt_rad=1.5, release_error_m=0.001, transient_s=0.5))
-    assert (error["release_reason"], error["release_t_s"], error["failed"]) == ("error", 0.5, True)
+    assert (error["release_reason"], error["release_t_s"], error["failed"]) == \
+        (Cause.PILOT_STICK_INPUT, 0.5, True)
     both = fly(dataclasses.replace(s, release_error_m=0.001, transient_s=0.5))
     # both rules broken at the first judged sample: the companion's own rule is named
-    assert (both["release_reason"], both["release_t_s"]) == ("tilt", 0.5)
+    assert (both["release_reason"], both["release_t_s"]) == (Cause.LIMIT, 0.5)
     judged_never = fly(dataclasses.replace(s, release_error_m=0.001, transient_s=1.5))
     assert (judged_never["failed"], judged_never["release_reason"]) == (False, "")
     assert math.isnan(judged_never["release_t_s"])
@@ -413,11 +419,12 @@ def test_the_kalman_path_is_flown_as_the_service_flies_it(monkeypatch) -> None:
 def test_the_filter_tracks_realistic_sensors_better_than_the_raw_samples() -> None:
     """The companion's controller (L1 + NMPC) on the realistic profile, 6 s. Measured: 0.17 m
     mean error after the transient with the samples as they are, 0.033 m with the filter;
-    at 0.05 s extra delay each way 5.0 m (tilt release) against 0.10 m."""
+    at 0.05 s extra delay each way 5.0 m (tilt release) against 0.10 m on the +-50 box; through
+    the companion's allocation (K, M, N within 34, 19, 31 N m) 0.45 m max, not released."""
     from sitl.campaign.sim import fly
 
     raw, kf = (fly(_realistic(1, delay_s=0.0, estimator=e)) for e in ("none", "kalman"))
     assert not kf["failed"] and kf["mean_error_after_transient_m"] < 0.06
     assert kf["mean_error_after_transient_m"] < 0.4 * raw["mean_error_after_transient_m"]
     raw, kf = (fly(_realistic(1, delay_s=0.05, estimator=e)) for e in ("none", "kalman"))
-    assert raw["failed"] and not kf["failed"] and kf["max_error_after_transient_m"] < 0.3
+    assert raw["failed"] and not kf["failed"] and kf["max_error_after_transient_m"] < 0.8

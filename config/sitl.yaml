@@ -83,6 +83,15 @@ sensors:
         # changed (discuss.bluerobotics.com, "Response time and minimum rotation speed for T200 with
         # Basic ESC"); no published thrust step response was found. Low confidence.
         time_constant_s: 0.1
+battery:                     # the emulated pack (sitl/world/battery.py): its terminal voltage drives the
+                             # T200 curve of the truth plant and is what SYS_STATUS / BATTERY_STATUS report
+  full_v: 16.8               # V open-circuit when full: Blue Robotics' 4S lithium-ion battery (4 x 4.2 V)
+  empty_v: 13.0              # V open-circuit when empty (4 x 3.25 V); linear in between (no knee modelled)
+  capacity_ah: 18.0          # Blue Robotics' 14.8 V 18 Ah lithium-ion battery
+  internal_resistance_ohm: 0.02  # assumed: 4S6P of 3 Ah 18650 cells at ~30 mOhm each (4 x 30 / 6)
+  hotel_current_a: 1.0       # assumed: Raspberry Pi, Navigator, camera (~16 W); the thrusters add the
+                             # T200 data's current_a (config/thrusters/t200_performance.csv) at the pack's voltage
+  charge: 1.0                # state of charge at boot (0..1): 1 = full
 streams:                     # message -> stream group (GCS_MAVLink stream tables); rates from SRn_* params
   SCALED_PRESSURE2: RAW_SENS
   SYS_STATUS: EXT_STAT
@@ -93,6 +102,7 @@ streams:                     # message -> stream group (GCS_MAVLink stream table
   RC_CHANNELS: RC_CHAN
   ATTITUDE: EXTRA1
   VFR_HUD: EXTRA2
+  BATTERY_STATUS: EXTRA3      # GCS_MAVLINK's STREAM_EXTRA3 (battery 0 only is emulated)
 heartbeat_hz: 1.0            # HEARTBEAT at 1 Hz [5][8]
 max_message_rate_hz: 400.0   # fastest rate SET_MESSAGE_INTERVAL can ask for (one per main-loop step)
 network:

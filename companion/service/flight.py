@@ -3,13 +3,19 @@
 A :class:`Flight` holds what exists only once the vehicle passed preflight (the output, the
 allocator, the thruster health) and what an engagement remembers (its origin and start time,
 the reference, failed solves in a row, the heading and counters at engage). Each engaged tick:
-output confirmed -> mission placed (once) -> reference -> controller step -> thruster watch ->
-allocation -> PWM out. A controller-side failure is returned as a reason; the service tells
-the supervisor and sends neutral.
+thrust bounds at the battery voltage -> output confirmed -> mission placed (once) -> reference
+-> controller step -> thruster watch -> allocation -> PWM out. A controller-side failure is
+returned as a reason; the service tells the supervisor and sends neutral.
+
+The battery voltage (judged by the session, :mod:`companion.vehicle.battery`) is applied at the
+start of a tick, before anything uses the bounds: the allocator (its bounds and its thrust ->
+PWM curve) is rebuilt at the new voltage and the controller re-bounded
+(:meth:`TrackingController.set_voltage`), both or neither, so no tick mixes two voltages.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -17,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from companion.control.controller import ControlResult, TrackingController
+from companion.control.l1 import compensation_delay
 from companion.estimation.kalman import command_delay, delay_estimate
 from companion.mission.autopilot import MissionProgress
 from companion.mission.check import plan_mission
@@ -220,12 +227,30 @@ class Flight:
         log.warning("%s (%d left)", failure.message(), self.thrusters.n - len(self.health.failed))
         setup = self.session.setup
         assert setup is not None
-        self.allocator = replan_allocator(self.thrusters, setup.motor_directions, self.health.failed)
+        # at the voltage and with the failures the allocation already has
+        self.allocator = replan_allocator(self.allocator.cfg, setup.motor_directions, self.health.failed)
         set_failed = getattr(self.controller, "set_failed", None)
         if callable(set_failed):
             set_failed(sorted(self.health.failed))
         if self.telemetry is not None and hasattr(self.telemetry, "log_event"):
             self.telemetry.log_event(failure.message())
+
+    # -- the battery -------------------------------------------------------------------------
+    def follow_battery(self) -> bool:
+        """Re-bound the allocation and the controller at the session's judged battery voltage
+        when it moved (a tick's start: never between two uses of the bounds). True if it did."""
+        if self.allocator is None:
+            return False
+        volts = self.session.battery.voltage
+        was = self.allocator.cfg.voltage
+        if volts == was:
+            return False
+        self.allocator = Allocator(dataclasses.replace(self.allocator.cfg, voltage=volts))
+        if self.controller is not None:
+            self.controller.set_voltage(volts)
+        log.info("thrust bounds at %.2f V (were %.2f V): +%.1f / -%.1f N per thruster", volts, was,
+                 self.allocator.curve.max_forward, self.allocator.curve.max_reverse)
+        return True
 
     # -- one engaged tick ---------------------------------------------------------------------
     def _tell_progress(self, t: float, x: np.ndarray, report: TickReport) -> None:
@@ -258,6 +283,7 @@ class Flight:
         """One engaged tick into ``report``; "" when it flew, else why the controller failed
         (the report then holds neutral and the service releases)."""
         assert self.output is not None and self.controller is not None and self.allocator is not None
+        self.follow_battery()
         ready = self.output.engage_step(now)
         if ready is None:
             report.pwm = NEUTRAL8.copy()
@@ -275,7 +301,12 @@ class Flight:
         report.p_ref_now = self.reference.state(t)[0][:3] if self.lookahead else report.x_ref[:3]
         report.lookahead_s = self.lookahead
         try:
-            result = self.controller.step(t + self.lookahead, x)
+            kalman = self.session.kalman
+            d_hat = kalman.disturbance if kalman is not None and kalman.ready else None
+            if d_hat is not None:   # the L1 on the filter's estimate, its bandwidth by the delay
+                self.controller.set_delay(compensation_delay(self.session.link.rtt_median_s,
+                                                             self.cfg.period))
+            result = self.controller.step(t + self.lookahead, x, disturbance=d_hat)
         except Exception as exc:  # any controller exception is a solver failure: fail safe
             self.counters.solver_failures += 1
             return self._fail(report, f"controller raised {type(exc).__name__}: {exc}")

@@ -28,6 +28,8 @@ from companion.safety.topside import TopsideWatch
 from companion.service.settings import CompanionConfig
 from companion.vehicle.ardusub import is_passthrough, mode_name, passthrough_motor
 from companion.vehicle.armed import ArmedWatch
+from companion.vehicle.battery import (BatteryJudge, battery_status_volts, load_battery_monitor,
+                                       sys_status_volts)
 from companion.vehicle.link import Link
 from companion.vehicle.mission_download import MissionWatch
 from companion.vehicle.preflight import (DEPTH_PARAMS, FAILSAFE_PARAMS, GCS_SYSID_NAMES, PARAMS_TO_READ, PreflightError,
@@ -99,6 +101,8 @@ class VehicleSession:
         self.identity.heartbeat_hz = max(cfg.rate_hz, 1.0)
         # the position against the pressure sensor and its own velocity (companion.estimation.crosscheck)
         self.crosscheck = PositionCrossCheck(velocity_check=cfg.velocity_check)
+        # the pack voltage the thrust bounds follow (companion.vehicle.battery; the flight applies it)
+        self.battery = BatteryJudge(load_battery_monitor(cfg.vehicle))
         self.setup: VehicleSetup | None = None
         # the mission uploaded to the vehicle (mission.trajectory: autopilot), downloaded and watched
         self.mission: MissionWatch | None = (MissionWatch(self.link) if cfg.trajectory == "autopilot"
@@ -165,6 +169,7 @@ class VehicleSession:
         self.armed_watch.reset()
         self.identity.reset()
         self.crosscheck.reset()
+        self.battery.forget()
         self._intervals_requested = False
         self._rates_checked = -math.inf
         self._rates_low_since = None
@@ -197,6 +202,9 @@ class VehicleSession:
         # the pilot's sticks (MANUAL_CONTROL becomes overrides of channels 1-6) at the loop rate,
         # so that a deflection is seen within one control period
         self.link.set_message_interval("RC_CHANNELS", self.cfg.rate_hz)
+        # the pack voltage (SYS_STATUS streams by default; BATTERY_STATUS is in EXTRA3)
+        if self.battery.cfg.request_hz > 0:
+            self.link.set_message_interval("BATTERY_STATUS", self.battery.cfg.request_hz)
         self._intervals_requested = True
         self._rates_requested = self.clock()
 
@@ -253,7 +261,8 @@ class VehicleSession:
 
     def _handle(self, msg: Any, now: float) -> None:
         t = msg.get_type()
-        if msg.get_srcComponent() == self.cfg.target_component:
+        from_autopilot = msg.get_srcComponent() == self.cfg.target_component
+        if from_autopilot:
             self.identity.on_frame(now, msg.get_seq())
             if t == "HEARTBEAT":
                 self.identity.on_heartbeat(now, msg.base_mode, msg.custom_mode)
@@ -278,8 +287,13 @@ class VehicleSession:
             self.takeover.on_rc_channels(now, [int(getattr(msg, f"chan{i}_raw", 0) or 0)
                                                for i in range(1, 19)],
                                          self._report_time(int(msg.time_boot_ms) / 1e3))
-        elif t == "HEARTBEAT" and msg.get_srcComponent() == self.cfg.target_component:
+        elif t == "HEARTBEAT" and from_autopilot:
             self.armed_watch.on_heartbeat(now, msg.base_mode)
+        elif t == "BATTERY_STATUS" and from_autopilot:
+            if getattr(msg, "id", None) == 0:      # battery 0: the pack SYS_STATUS reports too
+                self.battery.sample(now, battery_status_volts(msg), t)
+        elif t == "SYS_STATUS" and from_autopilot:
+            self.battery.sample(now, sys_status_volts(msg), t)
         elif t == "COMMAND_ACK":
             self.safe_mode.on_message(msg)
         elif self.mission is not None and (t.startswith("MISSION_") or t in ("GPS_GLOBAL_ORIGIN",

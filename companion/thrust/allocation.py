@@ -65,10 +65,11 @@ def _validated_directions(dirs: Sequence[int] | None, cfg: ThrusterConfig) -> np
 
 
 def pwm_to_wrench(pwm: Any, cfg: ThrusterConfig, true_directions: Sequence[int] | None = None,
-                  ) -> np.ndarray:
+                  curve: T200Curve | None = None) -> np.ndarray:
     """The body wrench (6,) that n PWM pulses produce: tau = B f, f_i = dir_i T(pwm_i).
 
-    ``T`` is the T200 curve at ``cfg.voltage`` (PWM clamped to [1100, 1900]) and ``dir_i`` the
+    ``T`` is the T200 curve at ``cfg.voltage`` (or ``curve``, e.g. at the emulated pack's
+    voltage now; PWM clamped to [1100, 1900]) and ``dir_i`` the
     motor's real MOT_n_DIRECTION (``true_directions``; default ``cfg.motor_directions``). Failed
     thrusters give no thrust, nor does a 0 us pulse: ArduPilot's "no output" (e.g. a passthrough
     channel after RC_OVERRIDE_TIME), on which the ESC stops. 1500 us x n gives exactly 0.
@@ -78,7 +79,8 @@ def pwm_to_wrench(pwm: Any, cfg: ThrusterConfig, true_directions: Sequence[int] 
         raise ValueError(f"pwm: expected {cfg.n} pulses, got {p.size}")
     dirs = (np.asarray(cfg.motor_directions, dtype=float) if true_directions is None
             else _validated_directions(true_directions, cfg))
-    f = cfg.curve.thrust(p) * dirs * cfg.active * (p > 0.0)
+    c = cfg.curve if curve is None else curve
+    f = c.thrust(p) * dirs * cfg.active * (p > 0.0)
     return cfg.matrix @ f
 
 
@@ -579,7 +581,7 @@ class Allocator:
 
     def delivered(self, pwm: Any) -> np.ndarray:
         """The wrench (6,) of pulses ``pwm`` on this vehicle (same as :func:`pwm_to_wrench`)."""
-        return pwm_to_wrench(pwm, self.cfg)
+        return pwm_to_wrench(pwm, self.cfg, curve=self.curve)
 
     # -- what the thrusters can do ----------------------------------------------------------------
     def wrench_bounds(self) -> tuple[np.ndarray, np.ndarray]:

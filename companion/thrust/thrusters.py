@@ -256,7 +256,7 @@ def load_thrusters(path: str | os.PathLike[str] = "vehicle/bluerov2_heavy.yaml")
             isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= n for m in failed):
         raise sec.fail("failed", f"= {failed!r}: must be a list of motor numbers in [1, {n}]")
     bat = root.section("battery")
-    bat.only(["voltage"])
+    bat.only(["voltage", "monitor"])   # monitor: companion.vehicle.battery
     lo, hi = T200Curve.voltage_range(curve_path)
     voltage = bat.number("voltage", lo, hi)
     cfg = ThrusterConfig(tuple(thrusters), tuple(int(v) for v in dirs), voltage,
@@ -273,6 +273,7 @@ class _Table:
     voltages: np.ndarray   # (V,) ascending
     pwm: np.ndarray        # (P,) ascending, common to all voltages
     force_kgf: np.ndarray  # (V, P)
+    current_a: np.ndarray | None   # (V, P), A drawn by one thruster; None: no current_a column
     neutral: float
 
 
@@ -294,24 +295,29 @@ def _read_table(meta_path: str) -> _Table:
         v, p, f = raw["voltage_v"], raw["pwm_us"], raw["force_kgf"]
     except (ValueError, IndexError):
         raise ConfigError(f"{csv}: must have columns voltage_v, pwm_us, force_kgf") from None
-    if not (np.all(np.isfinite(v)) and np.all(np.isfinite(p)) and np.all(np.isfinite(f))):
-        raise ConfigError(f"{csv}: non-numeric or missing values")
+    cur = raw["current_a"] if "current_a" in (raw.dtype.names or ()) else None
+    if not (np.all(np.isfinite(v)) and np.all(np.isfinite(p)) and np.all(np.isfinite(f))
+            and (cur is None or np.all(np.isfinite(cur)) and np.all(cur >= 0.0))):
+        raise ConfigError(f"{csv}: non-numeric, missing or negative values")
     volts = np.unique(v)
     grid = np.sort(p[v == volts[0]])
-    forces = []
+    forces, currents = [], []
     for volt in volts:
         sel = v == volt
         order = np.argsort(p[sel])
         if not np.array_equal(p[sel][order], grid):
             raise ConfigError(f"{csv}: voltage {volt:g} V has a different PWM grid than {volts[0]:g} V")
         forces.append(f[sel][order])
+        if cur is not None:
+            currents.append(cur[sel][order])
     if np.any(np.diff(grid) <= 0) or grid[0] != pmin or grid[-1] != pmax or neutral not in grid:
         raise ConfigError(f"{csv}: PWM grid must rise strictly from pwm_min {pmin:g} to pwm_max "
                           f"{pmax:g} through pwm_neutral {neutral:g}")
-    arrays = [volts, grid, np.array(forces)]
+    arrays = [volts, grid, np.array(forces)] + ([np.array(currents)] if cur is not None else [])
     for a in arrays:
         a.setflags(write=False)
-    return _Table(str(csv), arrays[0], arrays[1], arrays[2], neutral)
+    return _Table(str(csv), arrays[0], arrays[1], arrays[2],
+                  arrays[3] if cur is not None else None, neutral)
 
 
 class T200Curve:
@@ -328,7 +334,8 @@ class T200Curve:
     """
 
     def __init__(self, pwm_us: Sequence[float], thrust_n: Sequence[float], *,
-                 voltage: float = math.nan, neutral: float = 1500.0, source: str = "") -> None:
+                 voltage: float = math.nan, neutral: float = 1500.0, source: str = "",
+                 current_a: Sequence[float] | None = None) -> None:
         p = np.asarray(pwm_us, dtype=float).ravel()
         t = np.asarray(thrust_n, dtype=float).ravel()
         if p.size != t.size or p.size < 3 or not (np.all(np.isfinite(p)) and np.all(np.isfinite(t))):
@@ -374,8 +381,17 @@ class T200Curve:
         # band edges sit at +-_TINY N, so the inverse is exact for every representable thrust.
         self._inv_t = np.array(rev_t + [-_TINY, 0.0, _TINY] + fwd_t)
         self._inv_p = np.array(rev_p + [p[lo], float(neutral), p[hi]] + fwd_p)
-        for a in (self._knot_p, self._knot_t, self._inv_t, self._inv_p):
-            a.setflags(write=False)
+        # current(pwm): the published samples as they are (no monotonicity to keep)
+        self._cur_p: np.ndarray | None = None
+        self._cur_a: np.ndarray | None = None
+        if current_a is not None:
+            c = np.asarray(current_a, dtype=float).ravel()
+            if c.size != p.size or not np.all(np.isfinite(c)) or np.any(c < 0.0):
+                raise ValueError("T200Curve: current must be one finite value >= 0 A per pwm sample")
+            self._cur_p, self._cur_a = p.copy(), c
+        for a in (self._knot_p, self._knot_t, self._inv_t, self._inv_p, self._cur_p, self._cur_a):
+            if a is not None:
+                a.setflags(write=False)
         if self.dropped:
             log.debug("T200 curve %.2f V: dropped %d non-monotone samples", voltage, self.dropped)
 
@@ -396,13 +412,17 @@ class T200Curve:
             raise ConfigError(f"{tab.file}: voltage {voltage!r} V: must be a number in "
                               f"[{vmin:g}, {vmax:g}] (the published range)")
         k = int(np.searchsorted(tab.voltages, v))
-        if tab.voltages[k] == v:
-            kgf = tab.force_kgf[k]
-        else:
+
+        def at_v(rows: np.ndarray) -> np.ndarray:
+            if tab.voltages[k] == v:
+                return rows[k]
             v0, v1 = tab.voltages[k - 1], tab.voltages[k]
             w = (v - v0) / (v1 - v0)
-            kgf = (1.0 - w) * tab.force_kgf[k - 1] + w * tab.force_kgf[k]
-        return cls(tab.pwm, kgf * KGF, voltage=v, neutral=tab.neutral, source=tab.file)
+            return (1.0 - w) * rows[k - 1] + w * rows[k]
+
+        amps = None if tab.current_a is None else at_v(tab.current_a)
+        return cls(tab.pwm, at_v(tab.force_kgf) * KGF, voltage=v, neutral=tab.neutral,
+                   source=tab.file, current_a=amps)
 
     # -- the map and its inverse ----------------------------------------------------------------
     def thrust(self, pwm: Any) -> Any:
@@ -418,6 +438,22 @@ class T200Curve:
         if not np.isfinite(out).all():
             raise ValueError(f"T200Curve.pwm: non-finite thrust {thrust!r}")
         return float(out) if out.ndim == 0 else out
+
+    def current(self, pwm: Any) -> Any:
+        """Current in A one thruster draws at pulse width(s) ``pwm`` (us), linear between the
+        published samples, PWM clamped to the range; 0 at neutral. ValueError when the curve was
+        built without current data (:attr:`has_current`)."""
+        if self._cur_p is None or self._cur_a is None:
+            raise ValueError(f"T200Curve {self.source or ''}: no current data (column current_a)")
+        out = np.interp(pwm, self._cur_p, self._cur_a)
+        if not np.isfinite(out).all():
+            raise ValueError(f"T200Curve.current: non-finite PWM {pwm!r}")
+        return float(out) if out.ndim == 0 else out
+
+    @property
+    def has_current(self) -> bool:
+        """Whether :meth:`current` has data."""
+        return self._cur_a is not None
 
     @property
     def max_forward(self) -> float:

@@ -63,7 +63,18 @@ thrusters:
   failed: []                   # motor numbers the allocation must not use
 
 battery:
-  # V, picks the T200 curve (interpolated between the published 10-20 V curves). Blue Robotics'
-  # 4S lithium-ion battery: 14.8 V nominal, 16.8 V full; 16 V is also the voltage of Blue Robotics'
-  # headline T200 figures (docs/ardusub.md section 3).
+  # V, picks the T200 curve (interpolated between the published 10-20 V curves) until the vehicle
+  # reports its battery. Blue Robotics' 4S lithium-ion battery: 14.8 V nominal, 16.8 V full; 16 V
+  # is also the voltage of Blue Robotics' headline T200 figures (docs/ardusub.md section 3).
   voltage: 16.0
+  # At run time the thrust bounds follow the pack voltage ArduSub reports (BATTERY_STATUS of
+  # battery 0, SYS_STATUS.voltage_battery), judged by companion.vehicle.battery: a sample outside
+  # the T200 data's voltage range, missing (0, UINT16_MAX) or non-finite is ignored, and so is one
+  # this far from the smoothed voltage until enough samples in a row confirm it.
+  monitor:
+    time_constant_s: 10.0    # s, low-pass of the samples: a sag under a thrust burst is real but brief
+                             # (1 V for 1 s moves it < 0.1 V); a dive drains ~1 mV/s
+    hysteresis_v: 0.15       # the bounds move once the smoothed voltage is this far from theirs
+    max_jump_v: 1.5          # V from the smoothed voltage: a glitch, unless confirmed
+    confirm_samples: 5       # consistent samples in a row that confirm a jump (or the first voltage)
+    request_hz: 1.0          # BATTERY_STATUS asked for at this rate (SYS_STATUS streams anyway)

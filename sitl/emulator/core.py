@@ -3,9 +3,12 @@
 One physics step (``1 / physics.rate_hz`` simulated seconds)::
 
     ArduSub.update(t) -> 16 servo PWMs -> thrusters 1..8 (their wired outputs)
-        -> companion.allocation.pwm_to_wrench (T200 curve, the motors' physical directions)
-        -> [optional first-order thruster lag] -> Plant.step(tau) (companion.model, disturbances)
-        -> due telemetry on every link (HEARTBEAT, ATTITUDE, ...), statustexts
+        -> companion.allocation.pwm_to_wrench (T200 curve at the battery's voltage, the motors'
+           physical directions) -> [optional first-order thruster lag] -> Plant.step(tau)
+           (companion.model, disturbances)
+        -> battery drained by the thrusters' current (sitl.world.battery)
+        -> due telemetry on every link (HEARTBEAT, ATTITUDE, SYS_STATUS, BATTERY_STATUS, ...),
+           statustexts
 
 Between steps the thread serves the sockets (:class:`sitl.emulator.server.Server`). Time runs
 
@@ -67,6 +70,7 @@ from sitl.emulator.commands import MAV_CMD_LOCKSTEP_ADVANCE, CommandsMixin
 from sitl.world.disturbances import load_condition
 from sitl.emulator.missions import MissionProtocol, origin_message
 from sitl.emulator.params import ParamStore, load_profile
+from sitl.world.battery import Battery, BatteryModel
 from sitl.world.plant import Plant, wet_thrusters
 from sitl.world.sensors import Origin, depth_m, earth_velocity
 from sitl.emulator.server import NetConfig, Peer, RealTimePacer, Server, mavlink2, parse_endpoint
@@ -240,6 +244,7 @@ class SitlConfig:
     net: NetConfig = NetConfig()
     max_lag_s: float = 0.25
     standin: StandinGains = StandinGains()
+    battery: BatteryModel = BatteryModel()
     source: str = ""
 
 
@@ -248,7 +253,7 @@ def load_sitl_config(path: str | os.PathLike[str] = "sitl.yaml") -> SitlConfig:
     root = read_yaml(path)
     root.only(["vehicle", "conditions", "physics", "start", "environment", "origin", "rc_input",
                "failsafe", "sensors", "streams", "heartbeat_hz", "max_message_rate_hz",
-               "network", "standin", "vehicle_setup"])
+               "network", "standin", "vehicle_setup", "battery"])
     setup = root.section("vehicle_setup", {})
     vehicle_setup = tuple((k, setup.number(k, -1e6, 1e6)) for k in setup.keys())
     ph = root.section("physics")
@@ -305,6 +310,15 @@ def load_sitl_config(path: str | os.PathLike[str] = "sitl.yaml") -> SitlConfig:
     fields = list(StandinGains.__dataclass_fields__)
     sg.only(fields)
     gains = StandinGains(**{k: sg.number(k, 0.0, 100.0, getattr(StandinGains(), k)) for k in fields})
+    bat = root.section("battery")
+    bat.only(["full_v", "empty_v", "capacity_ah", "internal_resistance_ohm", "hotel_current_a",
+              "charge"])
+    full_v = bat.number("full_v", 5.0, 60.0)
+    battery = BatteryModel(full_v=full_v, empty_v=bat.number("empty_v", 1.0, full_v - 0.1),
+                           capacity_ah=bat.number("capacity_ah", 0.001, 1000.0),
+                           internal_resistance_ohm=bat.number("internal_resistance_ohm", 0.0, 10.0),
+                           hotel_current_a=bat.number("hotel_current_a", 0.0, 100.0),
+                           charge=bat.number("charge", 0.0, 1.0))
     return SitlConfig(
         vehicle=str(root.path("vehicle")), conditions=str(root.path("conditions")),
         rate_hz=ph.number("rate_hz", 10.0, 2000.0),
@@ -335,7 +349,7 @@ def load_sitl_config(path: str | os.PathLike[str] = "sitl.yaml") -> SitlConfig:
                       net.integer("params_per_step", 1, 1000),
                       net.number("udp_peer_timeout_s", 0.5, 3600.0)),
         max_lag_s=net.number("max_lag_s", 0.01, 10.0),
-        standin=gains, source=root.file,
+        standin=gains, battery=battery, source=root.file,
     )
 
 
@@ -356,6 +370,7 @@ class Snapshot:
     failsafe_gcs: bool
     clients: int
     rc_in: tuple[int, ...] = field(default=())
+    battery_v: float = math.nan   # the pack's terminal voltage (what SYS_STATUS reports), V
 
     @property
     def depth(self) -> float:
@@ -551,6 +566,8 @@ class Emulator(StreamsMixin, CommandsMixin):
             raise ConfigError(f"x0 = {list(x0 or [])!r}: must be 12 finite numbers [eta, nu]")
         self.plant = Plant(self.vehicle, condition, physics_dt=self.dt, seed=seed, x0=x_init,
                            surface_z=cfg.surface_z, hull_height=cfg.hull_height_m)
+        # the pack: its voltage drives the thrusters and is what SYS_STATUS / BATTERY_STATUS say
+        self.battery = Battery(cfg.battery, thr.curve_path)
         # the EKF origin (position estimate) and home
         self._origin_at = cfg.ekf_origin_delay_s
         self.home: np.ndarray | None = None       # home in the local frame (NED, m)
@@ -762,7 +779,8 @@ class Emulator(StreamsMixin, CommandsMixin):
             return Snapshot(self.plant.t, self.plant.steps, self.plant.x.copy(),
                             self.sub.outputs.copy(), self.thruster_pwm.copy(), self.tau.copy(),
                             self.sub.armed, self.sub.mode, self.sub.mode_name, self.sub.fs_pilot,
-                            self.sub.fs_gcs, len(self.server.peers()), tuple(self.sub.rc.radio_in))
+                            self.sub.fs_gcs, len(self.server.peers()), tuple(self.sub.rc.radio_in),
+                            self.battery.voltage)
 
     def get_param(self, name: str) -> float:
         with self._lock:
@@ -859,10 +877,13 @@ class Emulator(StreamsMixin, CommandsMixin):
                 if pwm is self.thruster_pwm:
                     pwm = pwm.copy()
                 pwm[motor - 1] = self._stuck[motor]
-            key = tuple(pwm)
+            curve = self.battery.curve()          # the T200 at the pack's voltage now
+            key = (*pwm, curve.voltage)
             if key != self._wrench_key:
-                self._tau_cmd = pwm_to_wrench(pwm, self.thrusters, self.physical_directions)
+                self._tau_cmd = pwm_to_wrench(pwm, self.thrusters, self.physical_directions, curve)
                 self._wrench_key = key
+            # failed thrusters draw nothing; a 0 us pulse neither (the ESC stops)
+            self.battery.step(self.dt, np.where(self.thrusters.active, pwm, 1500.0))
             self.tau = self.tau + self._lag_alpha * (self._tau_cmd - self.tau)
             self.plant.step(self.tau)
             self._history.append(self.plant.x.copy())

@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     from sitl.emulator.core import DelayLine, PositionFixes, SensorProfile, SitlConfig
     from sitl.emulator.params import ParamStore
     from sitl.emulator.server import Server
+    from sitl.world.battery import Battery
     from sitl.world.plant import Plant
 
 __all__ = ["MSG_IDS", "MSG_NAMES", "STREAM_GROUPS", "StreamsMixin"]
@@ -42,7 +43,7 @@ log = logging.getLogger("sitl.emulator")
 MSG_IDS: dict[str, int] = {
     "HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "LOCAL_POSITION_NED": 32,
     "GLOBAL_POSITION_INT": 33, "SERVO_OUTPUT_RAW": 36, "RC_CHANNELS": 65, "VFR_HUD": 74,
-    "SCALED_PRESSURE2": 137, "MISSION_CURRENT": 42,
+    "SCALED_PRESSURE2": 137, "MISSION_CURRENT": 42, "BATTERY_STATUS": 147,
 }
 #: MAVLink message id -> streamed message name
 MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
@@ -61,6 +62,7 @@ class StreamsMixin:
         plant: Plant
         server: Server
         thrusters: ThrusterConfig
+        battery: Battery
         sensors: SensorProfile
         home: np.ndarray | None
         load: float
@@ -159,9 +161,18 @@ class StreamsMixin:
         if name == "SYS_STATUS":
             present, enabled, health = sys_status_flags(self.sub.mode, self.sub.armed,
                                                         self.sub.position_ok)
+            mv, ca, pct = self._battery_fields()
             return mavlink2.MAVLink_sys_status_message(
-                present, enabled, health, int(min(self.load, 1.0) * 1000),
-                int(self.thrusters.voltage * 1000), -1, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+                present, enabled, health, int(min(self.load, 1.0) * 1000), mv, ca, pct,
+                0, 0, 0, 0, 0, 0)
+        if name == "BATTERY_STATUS":
+            # GCS_MAVLINK::send_battery_status of a pack-only monitor: the pack voltage in cell 0,
+            # the other cells UINT16_MAX; temperature unknown (INT16_MAX)
+            mv, ca, pct = self._battery_fields()
+            cells = [mv] + [_UINT16_MAX] * 9
+            return mavlink2.MAVLink_battery_status_message(
+                0, mavlink2.MAV_BATTERY_FUNCTION_ALL, mavlink2.MAV_BATTERY_TYPE_LION, _INT16_MAX,
+                cells, ca, int(round(self.battery.consumed_ah * 1000.0)), -1, pct)
         x = self._sensed()
         sp = self.sensors
         if name == "ATTITUDE":
@@ -216,6 +227,14 @@ class StreamsMixin:
                 self.cfg.origin.alt_m - z, -float(v[2]))
         return None
 
+    def _battery_fields(self) -> tuple[int, int, int]:
+        """(voltage mV, current cA, remaining %) of the pack now, as SYS_STATUS and BATTERY_STATUS
+        carry them."""
+        b = self.battery
+        mv = int(min(max(round(b.voltage * 1000.0), 1), _UINT16_MAX - 1))
+        ca = int(min(max(round(b.current * 100.0), 0), 32767))
+        return mv, ca, int(round(b.charge * 100.0))
+
     # -- other outgoing messages --------------------------------------------------------------------
     def _broadcast(self, msg: Any) -> None:
         for link in self.server.links:
@@ -255,6 +274,10 @@ class StreamsMixin:
             int(round(lat * 1e7)), int(round(lon * 1e7)),
             int(round((self.cfg.origin.alt_m - d) * 1000.0)), n, e, d, [nan] * 4, 0.0, 0.0, 0.0,
             int(self.plant.t * 1e6))
+
+
+_UINT16_MAX = 0xFFFF   # MAVLink's "no value" of a uint16 field (a cell that does not exist)
+_INT16_MAX = 0x7FFF    # BATTERY_STATUS.temperature: unknown
 
 
 def _i16(v: float) -> int:

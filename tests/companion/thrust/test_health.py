@@ -143,17 +143,20 @@ def test_emulator_fails_the_thruster_at_T(mode):
             chans = [65535] * 8 + [1500] * 4 + [pwm] * 4 + [0, 0]
             emu.call(lambda e: e.sub.rc_override(255, chans, e.time))
 
+        def at_pack(pwm):     # the thrust at the emulated pack's voltage (it sags by ~0.01 V a step)
+            return pwm_to_wrench(pwm, emu.thrusters, curve=emu.battery.curve())
+
         verticals(1700)
         emu.advance(0.9)
         before = emu.snapshot()
-        assert np.allclose(before.tau, pwm_to_wrench([1500] * 4 + [1700] * 4, emu.thrusters))
+        assert np.allclose(before.tau, at_pack([1500] * 4 + [1700] * 4), rtol=1e-3, atol=1e-9)
         emu.advance(0.2)
         verticals(1800)
         emu.advance(0.5)
         after = emu.snapshot()
         assert after.thruster_pwm[4] == 1800          # what it is sent, not what it does
         m5 = 1500 if mode == "zero" else 1700
-        assert np.allclose(after.tau, pwm_to_wrench([1500] * 4 + [m5] + [1800] * 3, emu.thrusters))
+        assert np.allclose(after.tau, at_pack([1500] * 4 + [m5] + [1800] * 3), rtol=1e-3, atol=1e-9)
 
 
 # -- closed loop: the companion's controller on the truth plant --------------------------------

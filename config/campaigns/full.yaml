@@ -26,7 +26,7 @@ axes:
   trajectory: {grid: [sine, helix]}
   sensors: {grid: [ideal, realistic]}
   failed_thruster: {grid: [none, 1, 5]}   # intact, a horizontal and a vertical motor dead
-  failure_t_s: 0                          # dead from the start: the companion's watch cannot name it
+  failure_t_s: 0                          # dead from the start: the companion's watch seldom names it
   delay_s: {uniform: [0.0, 0.15]}         # one way, on top of the profile's: the companion's range
   current_speed_m_s: {uniform: [0.0, 0.8]}
   current_direction_deg: {uniform: [0, 360]}

@@ -6,7 +6,7 @@
 # Measured: 26/48 failed (13 per controller; 20/24 realistic), mostly a current above ~0.4 m/s
 # or a dead thruster 5; the same file on the raw samples at 200 Hz (before): 36/48.
 # Through the companion's allocation at 16 V with its thruster watch: 25/48 (l1_nmpc 13, nmpc
-# 12), every run feasible; a motor dead from the start is never named (failure_t_s: 0).
+# 12), every run feasible; no motor dead from the start was named (failure_t_s: 0).
 name: quick
 master_seed: 16
 duration_s: 10

@@ -36,7 +36,8 @@
   :data:`~sitl.campaign.spec.TIME_STEP_S` grid; the filter is fed the wrench the companion
   believes delivered (flight.py's ``_applied``);
 - a failed thruster (dead from ``failure_t_s``; at 0, dead from the start, the watch has no
-  change to see and never names it) as the companion finds it: the companion's own thruster watch
+  change to see and seldom names it: 1 of 42 l1_nmpc runs of a full.yaml slice) as the
+  companion finds it: the companion's own thruster watch
   (``Flight._watch_thrusters``: :class:`~companion.thrust.health.ThrusterHealth` on the L1's
   ``sigma_hat``, then ``replan_allocator`` and ``controller.set_failed``) runs every tick on a
   :class:`~companion.service.flight.Flight` that holds only the allocation (:func:`_watch`);

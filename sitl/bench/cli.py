@@ -28,6 +28,7 @@ BENCHES: dict[str, str] = {
     "latency": "sitl.bench.latency",
     "mission": "sitl.bench.mission",
     "campaign": "sitl.bench.campaign",
+    "l1-delay": "sitl.bench.l1_delay",
 }
 
 

@@ -374,7 +374,16 @@ class TrackingController:
             tau_ref = tau_ref @ self.allocator.pseudo_inverse.T
         return x_ref, tau_ref
 
-    def step(self, t: float, x: np.ndarray) -> ControlResult:
+    def set_delay(self, delay_s: float) -> np.ndarray:
+        """The measured delay (s) from a disturbance to its compensation acting bounds the L1's
+        bandwidth (:func:`companion.control.l1.delay_bandwidth`); returns the bandwidth used."""
+        return self.l1.set_delay(delay_s)
+
+    def step(self, t: float, x: np.ndarray, disturbance: np.ndarray | None = None) -> ControlResult:
+        """One tick at ``t`` from the state ``x``. ``disturbance``: the state estimator's
+        disturbance wrench (:attr:`companion.estimation.kalman.KalmanEstimator.disturbance`);
+        given, the L1 adopts it as ``sigma_hat`` instead of running its own one-sample law on
+        ``x`` (:mod:`companion.control.l1`, "Filtered, delayed measurements")."""
         x = np.asarray(x, dtype=float).ravel()
         if x.shape != (NX,) or not np.all(np.isfinite(x)):
             self._tick += 1
@@ -382,8 +391,9 @@ class TrackingController:
             return ControlResult(z, self.tau_b.copy(), z, self.l1.sigma_hat.copy(), False,
                                  "non-finite state", 0.0,
                                  f=np.zeros(self.nmpc.nu) if self.thrust_level else None)
+        filtered = disturbance is not None
         if self.use_l1:
-            tau_l1, sigma_hat = self.l1.update(x)
+            tau_l1, sigma_hat = self.l1.adopt(disturbance) if filtered else self.l1.update(x)
         else:
             tau_l1, sigma_hat = np.zeros(NU), np.zeros(NU)
         solve_ms, solved = 0.0, False
@@ -416,19 +426,19 @@ class TrackingController:
                 self.tau_b = u
         self._tick += 1
         if self.thrust_level:
-            return self._thrust_tick(x, tau_l1, sigma_hat, solve_ms, solved)
+            return self._thrust_tick(x, tau_l1, sigma_hat, solve_ms, solved, filtered)
         tau = np.clip(self.tau_b + tau_l1, -self.tau_max, self.tau_max)
         ok = self._ok
         if not np.all(np.isfinite(tau)):
             tau, ok = np.zeros(NU), False
-        if self.use_l1:
+        if self.use_l1 and not filtered:
             self.l1.propagate(x, tau)
         return ControlResult(tau, self.tau_b.copy(), tau_l1, sigma_hat, ok,
                              self._status, solve_ms, solved)
 
 
     def _thrust_tick(self, x: np.ndarray, tau_l1: np.ndarray, sigma_hat: np.ndarray,
-                     solve_ms: float, solved: bool) -> ControlResult:
+                     solve_ms: float, solved: bool, filtered: bool) -> ControlResult:
         """Thrust-level tail of a tick (module doc): f within the bounds, tau = B f."""
         alloc = self.allocator
         ok = self._ok
@@ -439,7 +449,7 @@ class TrackingController:
         if not np.all(np.isfinite(f)):
             f, ok = np.zeros(self.nmpc.nu), False
         tau = self.B @ f
-        if self.use_l1:
+        if self.use_l1 and not filtered:
             self.l1.propagate(x, tau)
         return ControlResult(tau, self.tau_b.copy(), tau_l1, sigma_hat, ok, self._status,
                              solve_ms, solved, f=f)

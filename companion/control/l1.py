@@ -88,6 +88,28 @@ per axis, discretised exactly (eq. 30 is its Euler form, with the minus of eq. 2
 
     tau_L1(k) = a tau_L1(k-1) - (1 - a) sigma_hat(k),   a = e^{-omega_co Ts}
 
+Filtered, delayed measurements (``TrackingController.step(..., disturbance=d_hat)``). On a real
+vehicle the state comes from the Kalman filter (:mod:`companion.estimation.kalman`), fused from
+samples 30-300 ms old and propagated to a look-ahead time. The one-sample laws above, fed with
+that state, read every measurement correction of the filter as disturbance: a velocity
+correction ``dv`` within one tick becomes ``M dv / Ts`` (about 340 kg/s times ``dv`` in surge at
+20 Hz), and the look-ahead state they differentiate was itself predicted with the previous
+``tau_L1``, which closes a loop through the delay. So with a filter the L1 takes its estimate
+from the filter's predictor instead of its own. The filter's disturbance state ``d`` is the
+matched uncertainty of eq. (23) in the same units and frame, and it is adapted exactly as this
+section's predictor error asks: each sample's innovation (the predictor error) at the sample's
+own time, against the wrench that acted then (the commands, their delay and the thrusters' lag
+replayed), with a gain set by the noise (Kalman) instead of the deadbeat gain ``M Phi^-1``.
+The look-ahead never enters it. The control law is eq. (29) unchanged::
+
+    sigma_hat(k) = d_hat(k),      tau_L1(k) = a tau_L1(k-1) - (1 - a) sigma_hat(k)
+
+and the filter's bandwidth ``omega_co`` is bounded by the measured delay
+(:func:`delay_bandwidth`, ``docs/l1-delay.md``): the delay ``T`` from a change of the
+disturbance to its compensation acting (:func:`compensation_delay`: the samples' way, the
+command's way and one tick) may cost at most ``delay_phase`` of phase at ``omega_co``:
+``omega_co <= delay_phase / T``.
+
 Anti-windup: the caller applies ``tau = sat(tau_b + tau_L1)`` and hands that applied wrench to
 :meth:`L1Adaptive.propagate`. Because the predictor sees the saturated input, ``sigma_hat``
 keeps estimating the disturbance, not the saturation deficit, and so does not wind up; the
@@ -106,7 +128,7 @@ from companion.model import NU, Vehicle, dynamics, mass_matrix
 from companion.codegen import FastCall
 
 __all__ = ["L1Config", "L1Adaptive", "parse_l1_config", "LAWS", "estimator_matrix",
-           "steady_fraction", "noise_gain"]
+           "steady_fraction", "noise_gain", "delay_bandwidth", "compensation_delay"]
 
 LAWS = ("paper", "unbiased")
 
@@ -114,15 +136,38 @@ LAWS = ("paper", "unbiased")
 @dataclass(frozen=True)
 class L1Config:
     """A_s (diagonal, Hurwitz: all entries < 0), the filter bandwidth omega_co (rad/s) and the
-    adaptive law: ``paper`` (eq. 28, biased by e^{A_s Ts}) or ``unbiased`` (module doc)."""
+    adaptive law: ``paper`` (eq. 28, biased by e^{A_s Ts}) or ``unbiased`` (module doc), and
+    ``delay_phase`` (rad): the phase the measured delay may cost at ``omega_co``
+    (:func:`delay_bandwidth`)."""
 
     A_s: tuple[float, ...] = (-5.0, -5.0, -5.0, -10.0, -10.0, -10.0)
     omega_co: tuple[float, ...] = (2.0,) * 6
     law: str = "unbiased"
+    delay_phase: float = 0.5
+
+
+def compensation_delay(rtt_s: float | None, period: float) -> float:
+    """The delay (s) from a change of the disturbance to its compensation acting, as the
+    companion measures its link: the sample's way to the companion and the command's way back
+    (the TIMESYNC round trip ``rtt_s``) plus one control period (the tick that reads the sample
+    and the hold of its command). A missing or non-finite round trip counts as 0."""
+    rtt = float(rtt_s) if rtt_s is not None and math.isfinite(float(rtt_s)) else 0.0
+    return max(rtt, 0.0) + max(float(period), 0.0)
+
+
+def delay_bandwidth(omega_co, delay_s: float, delay_phase: float) -> np.ndarray:
+    """The L1 filter bandwidth (rad/s per axis) at a delay ``delay_s`` from a disturbance to its
+    compensation acting: ``min(omega_co, delay_phase / delay_s)`` (module doc,
+    ``docs/l1-delay.md``). A delay that is not finite or not positive leaves ``omega_co``."""
+    w = np.asarray(omega_co, dtype=float)
+    d = float(delay_s)
+    if not math.isfinite(d) or d <= 0.0:
+        return w.copy()
+    return np.minimum(w, delay_phase / d)
 
 
 def parse_l1_config(sec: Section) -> L1Config:
-    sec.only(["A_s", "omega_co", "law"])
+    sec.only(["A_s", "omega_co", "law", "delay_phase"])
     a_s = sec.vector("A_s", NU, -1e4, 0.0)
     if any(a >= 0 for a in a_s):
         raise sec.fail("A_s", f"= {a_s}: every diagonal entry must be < 0 (Hurwitz)")
@@ -130,7 +175,8 @@ def parse_l1_config(sec: Section) -> L1Config:
     if any(x <= 0 for x in w):
         raise sec.fail("omega_co", f"= {w}: every entry must be > 0 rad/s")
     law = sec.choice("law", LAWS, L1Config.law)
-    return L1Config(tuple(a_s), tuple(w), law)
+    phase = sec.number("delay_phase", 0.0, math.pi / 2, L1Config.delay_phase, lo_open=True)
+    return L1Config(tuple(a_s), tuple(w), law, phase)
 
 
 def _check(a: float, ts: float, law: str) -> tuple[float, float]:
@@ -177,7 +223,9 @@ class L1Adaptive:
 
     Per sample: ``update(x)`` returns ``(tau_l1, sigma_hat)`` from the measured state; after the
     caller has saturated ``tau_b + tau_l1``, ``propagate(x, tau_applied)`` (same ``x``) advances
-    the predictor. ``cfg.law`` selects the adaptive law (module doc).
+    the predictor. ``cfg.law`` selects the adaptive law (module doc). With a filter,
+    ``adopt(d_hat)`` replaces both: the filter's disturbance estimate is ``sigma_hat`` (module
+    doc, "Filtered, delayed measurements"); ``set_delay`` bounds the bandwidth.
     """
 
     def __init__(self, vehicle: Vehicle, cfg: L1Config, dt: float,
@@ -199,7 +247,8 @@ class L1Adaptive:
         # unbiased: sigma_hat += -M Phi^-1 (V_tilde - e^{A_s Ts} V_tilde_prev)  (FOH predictor)
         k = self.expA if self.law == "paper" else np.ones(NU)
         self.gain = -M @ np.diag(k / self.Phi)
-        self.alpha = np.exp(-np.array(cfg.omega_co, dtype=float) * self.dt)
+        self.omega = np.array(cfg.omega_co, dtype=float)
+        self.alpha = np.exp(-self.omega * self.dt)
         self.tau_max = np.asarray(tau_max, dtype=float)
         self.reset(np.zeros(12))
 
@@ -213,6 +262,27 @@ class L1Adaptive:
         self._V_prev = self.V_hat.copy()     # FOH: V at the last propagate
         self._ahead = np.zeros(NU)           # FOH: e V_tilde + Phi f_hat of the last propagate
 
+    def set_delay(self, delay_s: float) -> np.ndarray:
+        """Bound the filter's bandwidth by the delay ``delay_s`` (s) from a disturbance to its
+        compensation acting (:func:`delay_bandwidth`); returns the bandwidth now used."""
+        self.omega = delay_bandwidth(self.cfg.omega_co, delay_s, self.cfg.delay_phase)
+        self.alpha = np.exp(-self.omega * self.dt)
+        return self.omega.copy()
+
+    def adopt(self, d_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The law with a filter (module doc): ``sigma_hat`` is the filter's disturbance estimate
+        ``d_hat`` (body wrench, N and N m), then the low-pass of eq. (29). A non-finite estimate
+        keeps the previous one. Returns (tau_L1, sigma_hat)."""
+        d = np.asarray(d_hat, dtype=float).ravel()
+        if d.shape == (NU,) and np.all(np.isfinite(d)):
+            self.sigma_hat = d.copy()
+        return self._low_pass()
+
+    def _low_pass(self) -> tuple[np.ndarray, np.ndarray]:
+        tl = self.alpha * self.tau_l1 - (1.0 - self.alpha) * self.sigma_hat
+        self.tau_l1 = np.clip(tl, -self.tau_max, self.tau_max)
+        return self.tau_l1.copy(), self.sigma_hat.copy()
+
     def update(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Adaptive law and filter at a sample: returns (tau_L1, sigma_hat)."""
         V = np.asarray(x, dtype=float).ravel()[6:12]
@@ -225,9 +295,7 @@ class L1Adaptive:
             self.V_hat = V + V_tilde
             self.sigma_hat = self.sigma_hat + self.gain @ (V_tilde - self.expA * self._V_tilde_prev)
             self._V_tilde_prev = V_tilde
-        tl = self.alpha * self.tau_l1 - (1.0 - self.alpha) * self.sigma_hat
-        self.tau_l1 = np.clip(tl, -self.tau_max, self.tau_max)
-        return self.tau_l1.copy(), self.sigma_hat.copy()
+        return self._low_pass()
 
     def propagate(self, x: np.ndarray, tau_applied: np.ndarray) -> None:
         """Advance the predictor over one sample with the applied (saturated) wrench."""

@@ -216,7 +216,8 @@ def test_mot_direction_shows_a_companion_that_ignores_it():
     (m_ok, p_ok), (m_rev, p_rev) = result[1], result[-1]
     assert list(m_rev.servo[:4]) == [1400, 1400, 1400, 1600]    # the mixer flips motor 3
     assert list(p_rev.servo[:4]) == [1400, 1400, 1600, 1600]    # passthrough does not
-    assert p_ok.x[0] == pytest.approx(m_ok.x[0]) and abs(p_ok.x[5]) < 1e-9   # straight ahead
+    # straight ahead (the same headway but for the pack the first 2 s drained, sitl/world/battery.py)
+    assert p_ok.x[0] == pytest.approx(m_ok.x[0], rel=1e-4) and abs(p_ok.x[5]) < 1e-9
     # reversed: MANUAL pushes motor 3 forward (its weaker reverse side of the asymmetric T200 [3],
     # so it drifts a little); the naive passthrough pushes it backwards
     assert m_rev.x[0] > 0.8 * m_ok.x[0]

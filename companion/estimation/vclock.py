@@ -20,7 +20,9 @@ at most ``max_rise * T`` (5 ms for a 5 s stall), however long the stall: unlike 
 ``W`` seconds, which forgets its minimum once a stall outlasts ``W``.
 
 Offset from TIMESYNC. ArduPilot answers a TIMESYNC request with ``tc1`` = its time since boot in
-ns; with the round trip ``rtt`` measured by the companion, the vehicle read its clock at about
+ns; with the round trip ``rtt`` measured by the companion and ``now`` the answer's *arrival*
+(companion.vehicle.link stamps each read; a ``now`` taken at the next tick instead adds half the
+wait: 15 ms at 35 ms each way and a 50 ms tick), the vehicle read its clock at about
 ``now - rtt / 2``, so ``offset_ts = now - rtt / 2 - tc1 * 1e-9`` (error at most ``rtt / 2``). It
 also accounts for a constant telemetry latency that arrivals cannot see. It is used while recent
 (``timesync_valid`` seconds), but never above the arrivals' bound (no sample arrives before it
@@ -102,8 +104,8 @@ class VehicleClock:
             self._recent.popleft()
 
     def on_timesync(self, now: float, vehicle_s: float, rtt_s: float) -> bool:
-        """A TIMESYNC answer: the vehicle's clock read ``vehicle_s`` (tc1 * 1e-9) about ``rtt_s / 2``
-        before ``now``. Returns False (ignored) for a non-finite, negative or too slow round trip."""
+        """A TIMESYNC answer that arrived at ``now``: the vehicle's clock read ``vehicle_s``
+        (tc1 * 1e-9) about ``rtt_s / 2`` before. Returns False (ignored) for a non-finite, negative or too slow round trip."""
         vals = (float(now), float(vehicle_s), float(rtt_s))
         if not all(math.isfinite(v) for v in vals) or vehicle_s < 0 or not 0.0 <= rtt_s <= self.max_rtt:
             return False

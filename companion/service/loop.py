@@ -4,6 +4,12 @@ Tick k is due at ``start + k * period``: deadlines come from the start time, not
 of the previous tick, so the rate does not drift. A tick that ends after the next deadline is an
 overrun: it is counted and logged, and the missed deadlines are skipped (never run back to back
 to "catch up", which would burst stale commands).
+
+Between ticks the loop waits in :func:`companion.vehicle.link.sleep_reading` by default: a sleep
+that reads the MAVLink links of its thread as their bytes arrive, each read stamped with the
+link's clock, so that a TIMESYNC answer is timed when it arrived rather than at the next tick
+(the round trip was rounded up to the 50 ms tick before: 100 ms measured for 35 ms each way).
+A ``sleep`` passed in (a fake clock's) replaces it.
 """
 
 from __future__ import annotations
@@ -13,6 +19,8 @@ import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
+
+from companion.vehicle.link import sleep_reading
 
 __all__ = ["RateLoop", "LoopStats"]
 
@@ -36,11 +44,12 @@ class LoopStats:
 
 
 class RateLoop:
-    """Call ``tick(now)`` every ``period`` seconds until ``should_stop()`` or ``max_ticks``."""
+    """Call ``tick(now)`` every ``period`` seconds until ``should_stop()`` or ``max_ticks``;
+    ``sleep(seconds)`` waits for the next deadline (default: reading the thread's links)."""
 
     def __init__(self, period: float, tick: Callable[[float], None], *,
                  clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep,
+                 sleep: Callable[[float], None] = sleep_reading,
                  should_stop: Callable[[], bool] = lambda: False) -> None:
         if not period > 0:
             raise ValueError(f"loop period must be > 0, got {period}")

@@ -29,8 +29,20 @@ Everything that arrives is untrusted:
   :data:`TIMESYNC_MAX_AGE_S`. ArduPilot (GCS_MAVLINK::handle_timesync) answers with tc1 = the
   time it received the request, ``AP_HAL::micros64() * 1000`` ns since boot: ``rtt_s``,
   ``rtt_median_s`` and ``timesync_samples`` (companion time, vehicle seconds, rtt) map the
-  vehicle's clock. The round trip is measured at the next :meth:`poll`, so its resolution is
-  the polling period (one tick in the service).
+  vehicle's clock. The round trip ends when the answer *arrived*, not when it was handled: see
+  below.
+
+Arrival stamps. Every chunk of bytes read is stamped with the link's clock at the read, and a
+frame takes the stamp of the read that brought its last byte. :meth:`poll` reads at the tick;
+between ticks, :func:`sleep_reading` (the service loop's wait, companion.service.loop) blocks in
+select() on the sockets of the links opened in its thread and reads each chunk as it arrives
+(:meth:`Link.receive`: bytes only, decoded at the next poll within its budget), so a TIMESYNC
+round trip is what the link took, to a few ms, not rounded up to the 50 ms tick (measured before
+this: 100/150/250/300 ms at 35/70/105/143 ms each way, from the emulator both in lockstep and
+through the fault proxy in real time). The lockstep harness (sitl.harness.lockstep) does the
+same on simulated time: it advances one physics step at a time and calls :meth:`Link.receive`
+after each. Only TIMESYNC uses the stamp; the other messages are timed by the poll that hands
+them on (the service acts on them at the tick).
 """
 
 from __future__ import annotations
@@ -40,11 +52,14 @@ import logging
 import math
 import os
 import re
+import selectors
 import socket
 import statistics
 import struct
 import termios
+import threading
 import time
+import weakref
 from collections import deque
 from typing import Any, Callable, Iterable
 
@@ -56,9 +71,9 @@ from companion.vehicle.ardusub import PWM_MAX, PWM_MIN, PWM_NEUTRAL
 from companion.vehicle.signing import (SigningKey, apply_signing, describe, load_key,  # noqa: E402
                                refresh_timestamp, refused_counts)
 
-__all__ = ["Link", "LinkError", "ParamWrite", "parse_endpoint", "MAV_SEVERITY",
+__all__ = ["Link", "LinkError", "ParamWrite", "parse_endpoint", "sleep_reading", "MAV_SEVERITY",
            "CHAN_IGNORE_HIGH", "CHAN_RELEASE_HIGH", "POLL_BUDGET_S", "PARAM_WINDOW_S",
-           "PARAM_RETRY_S", "TIMESYNC_PERIOD_S"]
+           "PARAM_RETRY_S", "TIMESYNC_PERIOD_S", "RECEIVE_KEEP"]
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +89,10 @@ CHAN_RELEASE_HIGH = UINT16_MAX - 1  #: chan9-18: UINT16_MAX - 1 = release to RC
 POLL_BUDGET_S = 0.005
 MIN_FRAMES_PER_POLL = 32          #: handled per poll whatever the budget: progress under load
 READ_CHUNK = 16384                #: bytes per socket read
+#: bytes :meth:`Link.receive` may hold for the next poll: beyond them it reads nothing more (the
+#: socket keeps the rest). A 50 ms tick of the vehicle's ~150 frames/s is ~0.3 kB, of a
+#: 20 000 frames/s flood ~30 kB.
+RECEIVE_KEEP = 1 << 18
 #: a PARAM_VALUE is an answer if a PARAM_REQUEST_READ or PARAM_SET of its name left within this
 #: many seconds (several round trips of a slow telemetry link; requests are re-sent every
 #: PARAM_RETRY_S while unanswered, which keeps the window open while a write is pending)
@@ -135,6 +154,47 @@ def _peer_closed() -> None:
     raise ConnectionError("the vehicle closed the connection")
 
 
+#: the open links; :func:`sleep_reading` reads those opened in its own thread
+_OPEN: "weakref.WeakSet[Link]" = weakref.WeakSet()
+_OPEN_LOCK = threading.Lock()
+
+
+def sleep_reading(seconds: float) -> None:
+    """``time.sleep(seconds)`` that reads, as their bytes arrive, the open links of this thread.
+
+    Blocks in select() on the links opened by the calling thread (:attr:`Link.wants_receive`)
+    until ``seconds`` of monotonic time have passed; each link that becomes readable is read at
+    once (:meth:`Link.receive`), its bytes stamped with that link's clock. Decoding waits for
+    the next :meth:`Link.poll`, within its budget. With no such link it is ``time.sleep``.
+    Links of other threads are never touched (their owner polls them).
+    """
+    deadline = time.monotonic() + max(float(seconds), 0.0)
+    me = threading.get_ident()
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return
+        with _OPEN_LOCK:
+            links = [ln for ln in _OPEN if ln._owner == me and ln.wants_receive]
+        if not links:
+            time.sleep(remaining)
+            return
+        with selectors.DefaultSelector() as sel:
+            for ln in links:
+                fd = ln.fileno()
+                if fd is not None:
+                    try:
+                        sel.register(fd, selectors.EVENT_READ, ln)
+                    except (KeyError, ValueError, OSError):   # shared or dead fd: poll reads it
+                        continue
+            if not sel.get_map():
+                time.sleep(remaining)
+                return
+            ready = sel.select(remaining)
+        for key, _ in ready:
+            key.data.receive()
+
+
 class Link:
     """One MAVLink connection to one vehicle (target system/component), non-blocking polling."""
 
@@ -172,6 +232,12 @@ class Link:
         self.last_poll_s = 0.0
         self._rx = bytearray()
         self._rx_pos = 0
+        self._rx_base = 0                 # stream offset of _rx[0] (bytes read on this connection)
+        #: (stream offset just after a read's last byte, the link's clock at that read), oldest first
+        self._rx_stamps: deque[tuple[int, float]] = deque()
+        self._rx_failed: BaseException | None = None   # a read between ticks failed: close at poll
+        self._arrived = -math.inf         # the arrival stamp of the frame being handled
+        self._owner = threading.get_ident()   # the thread whose sleep_reading reads this link
         self._frame_bytes = 30.0          # running mean frame length, for backlog_frames
         self._peer_parser: Any = None     # decodes foreign GCS heartbeats (no signing state)
         #: last HEARTBEAT time of each GCS peer (MAV_TYPE_GCS) other than this link itself
@@ -235,6 +301,9 @@ class Link:
         self.last_vehicle_heartbeat = -math.inf
         self._opened_at = self.clock()
         self._reset_receive_state()
+        self._owner = threading.get_ident()
+        with _OPEN_LOCK:
+            _OPEN.add(self)
         log.info("opened %s as system %d component %d, signing %s", self.url,
                  self.source_system, self.source_component, describe(self.signing_key))
 
@@ -243,6 +312,9 @@ class Link:
         belongs to the old one (``param_seq`` keeps counting)."""
         self._rx = bytearray()
         self._rx_pos = 0
+        self._rx_base = 0
+        self._rx_stamps.clear()
+        self._rx_failed = None
         self.drained, self.backlog_frames = True, 0
         self.params.clear()
         self.param_count = None
@@ -266,6 +338,8 @@ class Link:
         return u, b
 
     def close(self) -> None:
+        with _OPEN_LOCK:
+            _OPEN.discard(self)
         if self.conn is not None:
             self._refused_before = self.refused
             try:
@@ -332,24 +406,81 @@ class Link:
             if not data:
                 drained = True
                 break
-            if self._rx_pos:
-                del self._rx[:self._rx_pos]
-                self._rx_pos = 0
-            self._rx += data
+            self._append(data, now)
+        consumed = self._rx_base + self._rx_pos
+        while self._rx_stamps and self._rx_stamps[0][0] <= consumed:
+            self._rx_stamps.popleft()          # reads whose bytes are all handled
         self.drained = drained
         self.backlog_frames = 0 if drained else self._estimate_backlog()
         self.last_poll_s = time.perf_counter() - t0
         return out
 
     def _read(self) -> bytes | None:
-        """What the connection has now (b"" if nothing), None if it broke (then closed)."""
-        try:
-            data = self.conn.recv(READ_CHUNK)
-        except (OSError, ConnectionError) as exc:
+        """What the connection has now (b"" if nothing), None if it broke (then closed; a failure
+        met by :meth:`receive` closes it here, once what came before it is handled)."""
+        exc = self._rx_failed
+        if exc is None:
+            try:
+                data = self.conn.recv(READ_CHUNK)
+            except (OSError, ConnectionError) as e:
+                exc = e
+        if exc is not None:
             log.warning("receive failed: %s", exc)
             self.close()
             return None
         return bytes(data) if data else b""
+
+    def _append(self, data: bytes, at: float) -> None:
+        """Bytes read at ``at`` (the link's clock) into the receive buffer, stamped."""
+        if self._rx_pos:
+            del self._rx[:self._rx_pos]
+            self._rx_base += self._rx_pos
+            self._rx_pos = 0
+        self._rx += data
+        self._rx_stamps.append((self._rx_base + len(self._rx), at))
+
+    def _arrival(self, end: int, default: float) -> float:
+        """When the byte before buffer index ``end`` was read (frames come in order, so the
+        stamps of reads that ended before it are dropped)."""
+        stamps, pos = self._rx_stamps, self._rx_base + end
+        while stamps and stamps[0][0] < pos:
+            stamps.popleft()
+        return stamps[0][1] if stamps else default
+
+    # -- receive between ticks -------------------------------------------------------------
+    def fileno(self) -> int | None:
+        """The connection's file descriptor for select() (None: closed, or not selectable)."""
+        fd = getattr(self.conn, "fd", None) if self.conn is not None else None
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
+    @property
+    def wants_receive(self) -> bool:
+        """Open, selectable, no read failed since the last poll, and under :data:`RECEIVE_KEEP`
+        bytes waiting for it: :func:`sleep_reading` should wait on this link."""
+        return (self.conn is not None and self._rx_failed is None and self.fileno() is not None
+                and len(self._rx) - self._rx_pos < RECEIVE_KEEP)
+
+    def receive(self, now: float | None = None) -> int:
+        """Read what the connection has now into the receive buffer, stamped ``now`` (default
+        the link's clock), without decoding: the next :meth:`poll` handles it. Returns the bytes
+        read. Never blocks, never closes: a failed read is kept and closes the link at the next
+        poll, after what arrived before it is handled. Reads nothing while :attr:`wants_receive`
+        is False (over :data:`RECEIVE_KEEP` bytes wait)."""
+        if not self.wants_receive:
+            return 0
+        now = self.clock() if now is None else now
+        got = 0
+        while len(self._rx) - self._rx_pos < RECEIVE_KEEP:
+            try:
+                data = self.conn.recv(READ_CHUNK)
+            except (OSError, ConnectionError) as exc:
+                self._rx_failed = exc
+                break
+            if not data:
+                break
+            self._append(bytes(data), now)
+            got += len(data)
+        return got
 
     def _estimate_backlog(self) -> int:
         waiting = len(self._rx) - self._rx_pos
@@ -405,6 +536,7 @@ class Link:
                         self.bad_frames += 1     # the parser returned other bytes than this header's
                         msg = None
                     if msg is not None:
+                        self._arrived = self._arrival(i, now)
                         self._accept(msg, now, out)
                         if self.conn is None:
                             return True
@@ -463,6 +595,8 @@ class Link:
         self.gcs_heartbeats[key] = now
 
     def _accept(self, msg: Any, now: float, out: list[Any]) -> None:
+        """One message of the target, handled at ``now`` (the poll); it arrived at
+        ``self._arrived`` (its read's stamp)."""
         self.received += 1
         mtype = msg.get_type()
         if mtype == "HEARTBEAT":
@@ -475,7 +609,7 @@ class Link:
         elif mtype == "PARAM_VALUE":
             self._on_param_value(msg, now)
         elif mtype == "TIMESYNC":
-            self._on_timesync(msg, now)
+            self._on_timesync(msg, self._arrived)
         out.append(msg)
 
     # -- parameters and time, as received ----------------------------------------------------
@@ -544,6 +678,7 @@ class Link:
         return None
 
     def _on_timesync(self, msg: Any, now: float) -> None:
+        """An answer that arrived at ``now`` (its arrival stamp, see the module docstring)."""
         if int(msg.tc1) == 0:
             return                       # the vehicle's own request: not ours to measure
         for ts1, sent in list(self._ts_pending.items()):
@@ -593,17 +728,23 @@ class Link:
                 self.sent_heartbeats += 1
 
     def timesync_if_due(self, now: float | None = None) -> bool:
-        """TIMESYNC request (tc1 = 0, ts1 = ``now`` in ns) once per ``timesync_period``; True if sent."""
+        """TIMESYNC request once per ``timesync_period`` (due by ``now``); True if sent.
+
+        tc1 = 0 and ts1 = the link's clock *as the request leaves*, in ns: a tick's ``now`` is
+        when the tick began, and what it did before this call (the poll's telemetry, several ms
+        with the Kalman filter) is not the link's (rov-companion at 35 ms each way through the
+        fault proxy: 85 ms timed from the tick's start, 75 ms at the proxy)."""
         now = self.clock() if now is None else now
         if now - self._last_ts_sent < self.timesync_period:
             return False
         self._last_ts_sent = now
-        ts1 = round(now * 1e9)
+        sent = self.clock()
+        ts1 = round(sent * 1e9)
         while ts1 in self._ts_pending or ts1 == 0:
             ts1 += 1
         if not self._send("timesync_send", 0, ts1):
             return False
-        self._ts_pending[ts1] = now
+        self._ts_pending[ts1] = sent
         while len(self._ts_pending) > 2 * TIMESYNC_MAX_AGE_S / max(self.timesync_period, 0.1) + 2:
             del self._ts_pending[next(iter(self._ts_pending))]
         return True

@@ -4,13 +4,19 @@ Each control period the emulator advances ``period`` of simulated time (its tele
 the companion's socket), and the companion ticks once with the emulator's clock. The override it
 sends is read by the emulator at its next physics step. No sleeps: time only moves when
 :meth:`Flight.step` says so.
+
+The period is advanced one physics step at a time, and after each step the companion's link
+reads what arrived (:func:`advance_reading`): the lockstep twin of the service's wait between
+ticks (:func:`companion.vehicle.link.sleep_reading`), so that a message is stamped with the
+simulated time it arrived at, to one physics step (2.5 ms at 400 Hz), and a TIMESYNC round trip
+is the link's, not rounded up to the tick.
 """
 
 from __future__ import annotations
 
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -21,11 +27,25 @@ from companion.service.settings import load_companion_config
 from sitl.emulator.core import Emulator
 from sitl.harness.clients import MavClient, heartbeat_each_second, running_emulator, sign_like_the_vehicle
 
-__all__ = ["Flight", "flight", "engage_by_pilot", "DEEP_START"]
+__all__ = ["Flight", "flight", "engage_by_pilot", "advance_reading", "DEEP_START"]
 
 #: where test flights start unless told otherwise: 12 m deep, so that the default mission (the
 #: sine, 10 m up and down) passes the companion's check against the water
 DEEP_START = np.array([0.0, 0.0, 12.0] + [0.0] * 9)
+
+
+def advance_reading(emu: Emulator, link: Any, seconds: float,
+                    after_step: Callable[[], None] | None = None) -> float:
+    """Advance the lockstep emulator ``seconds`` (whole physics steps) one step at a time; after
+    each, ``after_step()`` (e.g. a proxy's sync) and ``link.receive()``: the link reads what
+    arrived in that step, stamped with its clock (the emulator's in lockstep). Returns the time."""
+    for _ in range(int(round(seconds / emu.dt))):
+        emu.advance(emu.dt)
+        if after_step is not None:
+            after_step()
+        if link.is_open:
+            link.receive()
+    return emu.time
 
 
 @dataclass
@@ -49,7 +69,7 @@ class Flight:
         for _ in range(n):
             if self.topside_alive:
                 heartbeat_each_second(self.topside, self.emu.time, self.period)
-            self.emu.advance(self.period)
+            advance_reading(self.emu, self.companion.link, self.period)
             rep = self.companion.tick(self.emu.time)
             self.reports.append(rep)
             self.thruster_pwm.append(self.emu.snapshot().thruster_pwm.copy())

@@ -875,7 +875,9 @@ class ProxiedFlight:
 
     The emulator listens on two ports: the companion's (through the proxy) and the GCS's
     (direct). Each step waits (bounded) until the proxy has passed on every byte either side
-    wrote, so that lockstep stays deterministic with a zero-delay proxy.
+    wrote, so that lockstep stays deterministic with a zero-delay proxy; as in the plain flight,
+    the period advances one physics step at a time, the link reading what arrived after each
+    (:func:`sitl.harness.lockstep.advance_reading`; the wait is then for the emulator's bytes).
     """
 
     emu: Any
@@ -904,14 +906,14 @@ class ProxiedFlight:
         self.proxy.wait_idle(up_bytes=up, down_bytes=down, timeout=5.0)
 
     def step(self, n: int = 1) -> Any:
+        from sitl.harness.clients import heartbeat_each_second
+        from sitl.harness.lockstep import advance_reading
+
         rep = None
         for _ in range(n):
             if self.topside_alive:
-                from sitl.harness.clients import heartbeat_each_second
-
                 heartbeat_each_second(self.topside, self.emu.time, self.period)
-            self.emu.advance(self.period)
-            self.sync()
+            advance_reading(self.emu, self.companion.link, self.period, self.sync)
             rep = self.companion.tick(self.emu.time)
             self.sync()
             self.reports.append(rep)

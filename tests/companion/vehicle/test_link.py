@@ -17,6 +17,7 @@ import select
 import socket
 import statistics
 import termios
+import threading
 import time
 
 import pytest
@@ -24,7 +25,8 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
-from companion.vehicle.link import PARAM_RETRY_S, PARAM_WINDOW_S, POLL_BUDGET_S, Link  # noqa: E402
+from companion.vehicle.link import (PARAM_RETRY_S, PARAM_WINDOW_S, POLL_BUDGET_S, Link,  # noqa: E402
+                                    sleep_reading)
 from companion.vehicle.output import PassthroughOutput  # noqa: E402
 from companion.vehicle.preflight import VehicleSetup  # noqa: E402
 from companion.safety.supervisor import Mode  # noqa: E402
@@ -107,6 +109,11 @@ def wait_in_socket(link: Link, nbytes: int, timeout: float = 5.0) -> None:
             return
         select.select([sock], [], [], 0.01)
     raise AssertionError(f"{nbytes} bytes did not reach the link's socket")
+
+
+def wait_readable(link: Link, timeout: float = 5.0) -> None:
+    """Until the link's socket is readable (data or EOF; bounded)."""
+    assert select.select([link.fileno()], [], [], timeout)[0], "nothing reached the link's socket"
 
 
 @pytest.fixture
@@ -446,8 +453,101 @@ def test_timesync_accepts_only_answers_to_our_requests(vehicle, clock):
     assert link.timesync_rejected == 2
 
 
+def test_a_timesync_answer_read_between_ticks_is_timed_at_its_arrival(vehicle, clock):
+    """The round trip ends when the answer was read (Link.receive, between ticks), not at the
+    poll that decodes it: 71 ms, where the tick at 100 ms would say 100 ms."""
+    link = vehicle.link
+    samples = []
+    link.on_timesync = lambda *s: samples.append(s)
+    t0 = clock.t
+    assert link.timesync_if_due()
+    (req,) = vehicle.rx(1.0)
+    clock.t = t0 + 0.071
+    vehicle.send(frame(M.MAVLink_timesync_message(7_000_000_000, req.ts1)))
+    assert link.receive() > 0 and link.rtt_s is None        # read and stamped, not yet decoded
+    clock.t = t0 + 0.100                                    # the next tick
+    assert [m.get_type() for m in link.poll()] == ["TIMESYNC"]
+    assert link.rtt_s == pytest.approx(0.071, abs=1e-9)
+    assert samples == [(pytest.approx(t0 + 0.071), 7.0, pytest.approx(0.071))]
+
+
+def test_the_request_is_timed_as_it_leaves_not_at_the_ticks_start(vehicle, clock):
+    """``now`` (the tick's start) says when it is due; ts1 and the round trip's start are the
+    link's clock at the send, after what the tick did before."""
+    link = vehicle.link
+    tick_start = clock.t
+    clock.t += 0.008                                        # the tick's poll took 8 ms
+    assert link.timesync_if_due(tick_start)
+    (req,) = vehicle.rx(1.0)
+    assert req.ts1 == round(clock.t * 1e9)
+    clock.t += 0.070
+    vehicle.send(frame(M.MAVLink_timesync_message(7_000_000_000, req.ts1)))
+    link.poll()
+    assert link.rtt_s == pytest.approx(0.070, abs=1e-9)
+    assert not link.timesync_if_due(tick_start + 0.9)       # due again 1 s after the tick's start
+    assert link.timesync_if_due(tick_start + 1.0)
+
+
+def test_sleep_reading_reads_the_links_of_its_own_thread_only(clock):
+    """The loop's wait reads (and stamps) a link opened in its thread; a link opened in another
+    thread is left to its owner: its bytes are stamped at the owner's poll."""
+    mine = FakeVehicle(clock)
+    theirs: list = []
+    t = threading.Thread(target=lambda: theirs.append(FakeVehicle(clock)))
+    t.start()
+    t.join(10.0)
+    (other,) = theirs
+    try:
+        for v in (mine, other):
+            v.link.timesync_period = 0.0
+            assert v.link.timesync_if_due()
+            (req,) = v.rx(1.0)
+            v.send(frame(M.MAVLink_timesync_message(7_000_000_000, req.ts1)))
+        sent = clock.t
+        clock.t = sent + 0.035
+        sleep_reading(0.01)
+        clock.t = sent + 0.050
+        assert mine.link.poll() and other.link.poll()
+        assert mine.link.rtt_s == pytest.approx(0.035, abs=1e-9)
+        assert other.link.rtt_s == pytest.approx(0.050, abs=1e-9)
+    finally:
+        mine.close()
+        other.close()
+
+
+def test_a_connection_closed_between_ticks_closes_the_link_after_what_came_before(vehicle, clock):
+    link = vehicle.link
+    assert link.timesync_if_due()
+    (req,) = vehicle.rx(1.0)
+    clock.t += 0.07
+    vehicle.send(frame(M.MAVLink_timesync_message(7_000_000_000, req.ts1)) + frame(heartbeat()))
+    vehicle.peer.close()
+    wait_readable(link)
+    link.receive()
+    assert link.is_open and not link.wants_receive           # the failure waits for the poll
+    clock.t += 0.03
+    assert [m.get_type() for m in link.poll()] == ["TIMESYNC", "HEARTBEAT"]
+    assert not link.is_open and link.rtt_s == pytest.approx(0.07, abs=1e-9)
+
+
+def test_receive_holds_at_most_receive_keep_bytes_for_the_poll(vehicle, monkeypatch):
+    import companion.vehicle.link as link_module
+
+    monkeypatch.setattr(link_module, "RECEIVE_KEEP", 100)
+    monkeypatch.setattr(link_module, "READ_CHUNK", 64)
+    link = vehicle.link
+    n = 50
+    vehicle.send(b"".join(frame(M.MAVLink_attitude_message(i, 0, 0, 0, 0, 0, 0)) for i in range(n)))
+    assert 100 <= link.receive() < 100 + 64 and not link.wants_receive
+    assert link.receive() == 0
+    got = link.poll()
+    assert [m.time_boot_ms for m in got] == list(range(n)) and link.wants_receive
+
+
 @pytest.mark.integration
-def test_timesync_in_lockstep_measures_one_tick_at_most():
+def test_timesync_in_lockstep_measures_one_physics_step_at_most():
+    """No link delay: the emulator answers at its next physics step, and the harness reads the
+    link after every step, so the round trip is one step (2.5 ms), not the 50 ms tick."""
     with flight() as f:
         f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
         link = f.companion.link
@@ -457,24 +557,36 @@ def test_timesync_in_lockstep_measures_one_tick_at_most():
         assert link.timesync_if_due(t_sent)
         f.step()
         _, vehicle_s, rtt = link.timesync_samples[n]
-        assert 0.0 <= rtt <= f.period + 1e-9          # answered at once; seen at the next tick
+        assert 0.0 <= rtt <= f.emu.dt + 1e-9
         assert vehicle_s == pytest.approx(t_sent, abs=1e-6)   # the emulator's clock is ours
 
 
 @pytest.mark.integration
-def test_timesync_rtt_through_100_ms_each_way():
+@pytest.mark.parametrize("delay_ms", [35, 70, 105, 143])
+def test_round_trip_is_twice_the_delay_off_the_tick_in_real_time(delay_ms):
+    """A 20 Hz loop (RateLoop and its default wait) on the wall clock, through the fault proxy
+    delaying each way: the round trip is twice the delay plus the proxy's and the emulator's few
+    ms, where a round trip timed at the tick was rounded up to it (100, 150, 250, 300 ms)."""
+    from companion.service.loop import RateLoop
+
+    d = delay_ms / 1000.0
     with running_emulator(lockstep=True) as emu, \
-            FaultProxy(emu.ports[0], up=FaultSpec(delay_s=0.1), down=FaultSpec(delay_s=0.1),
+            FaultProxy(emu.ports[0], up=FaultSpec(delay_s=d), down=FaultSpec(delay_s=d),
                        max_seconds=60) as proxy:
         emu.advance(0.5)                              # tc1 = 0 would be a request, not an answer
-        link = Link(proxy.url)                        # the wall clock
+        link = Link(proxy.url, timesync_period=0.2)   # the wall clock
         link.open()
+
+        def tick(now: float) -> None:
+            link.poll()
+            link.heartbeat_if_due(now)
+            link.timesync_if_due(now)
+
         try:
-            link.timesync_period = 0.0
-            for _ in range(3):
-                assert link.timesync_if_due()
-                n = len(link.timesync_samples)
-                assert link.wait(lambda n=n: len(link.timesync_samples) > n, 3.0)
-            assert 0.19 <= link.rtt_median_s <= 0.3, list(link.timesync_samples)
+            loop = RateLoop(0.05, tick, should_stop=lambda: len(link.timesync_samples) >= 7)
+            loop.run(max_seconds=10.0)
+            rtts = [rtt for _, _, rtt in link.timesync_samples]
+            assert len(rtts) >= 7, rtts
+            assert 2 * d <= statistics.median(rtts) <= 2 * d + 0.008, rtts
         finally:
             link.close()

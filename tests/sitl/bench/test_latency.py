@@ -1,7 +1,9 @@
-"""`rov-bench latency` (issue 14, item 5): a tiny run writes the JSON and the PNG, a cell is
-deterministic, bad arguments are one line; the emulator's ``link_latency_s`` keyword.
+"""`rov-bench latency` (issue 14, item 5; issue 22): a tiny run writes the JSON and the PNG, a
+cell is deterministic, bad arguments are one line; the emulator's ``link_latency_s`` keyword; the
+campaign's 1 m error rule; the default grid is off the 50 ms tick and flies both missions.
 
-The bench's numbers are not judged here (it prints them); only their shape and reproducibility.
+The bench's numbers are not judged here (it prints them); only their shape, the round trip it
+measures and reproducibility.
 """
 
 import json
@@ -12,7 +14,8 @@ import pytest
 
 from companion.config import ConfigError, config_dir
 from sitl.bench.cli import main
-from sitl.bench.latency import CELL_KEYS, CellSpec, run_cell
+from sitl.bench.latency import (CELL_KEYS, DELAYS_MS, QUICK_DELAYS_MS, TRAJECTORIES, CellSpec,
+                                cells_for, error_failures, run_cell)
 from sitl.harness.clients import MavClient, running_emulator
 
 FLIGHT_S = 1.5
@@ -20,10 +23,11 @@ FLIGHT_S = 1.5
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    """`rov-bench latency --delays 50 --flight 1.5`: two cells (with / without compensation)."""
+    """`rov-bench latency --delays 35 --trajectories helix --flight 1.5`: two cells (with /
+    without compensation)."""
     out = tmp_path_factory.mktemp("latency")
-    rc = main(["latency", "--delays", "50", "--flight", str(FLIGHT_S), "--seed", "3",
-               "--json", str(out / "lat.json")])
+    rc = main(["latency", "--delays", "35", "--trajectories", "helix", "--flight", str(FLIGHT_S),
+               "--seed", "3", "--json", str(out / "lat.json")])
     return rc, out
 
 
@@ -33,7 +37,8 @@ def test_json_has_one_cell_per_delay_and_compensation_with_the_issue_keys(tiny):
     assert rc == 0
     report = json.loads((out / "lat.json").read_text())
     cells = report["cells"]
-    assert [(c["delay_ms"], c["compensation"]) for c in cells] == [(50, False), (50, True)]
+    assert [(c["trajectory"], c["delay_ms"], c["compensation"]) for c in cells] == \
+        [("helix", 35, False), ("helix", 35, True)]
     for c in cells:
         assert list(c)[:len(CELL_KEYS)] == list(CELL_KEYS)
         assert c["loss"] == 0.1 and c["sensors"] == "realistic" and c["scenario"] == "current"
@@ -45,10 +50,16 @@ def test_json_has_one_cell_per_delay_and_compensation_with_the_issue_keys(tiny):
         assert sum(c["release_causes"].values()) == c["releases"]
         assert c["pwm_out_of_range"] == 0
         assert c["frames_lost"]["up"] > 0 and c["frames_lost"]["down"] > 0   # 10 % loss both ways
-        assert c["rtt_ms_median"] >= 100.0        # 50 ms each way: the TIMESYNC round trip
-        assert c["companion"] == {"compensate_delay": c["compensation"],
+        # 35 ms each way and the profile's jitter (up to 10 ms each way), not the 100 ms that a
+        # round trip timed at the next 50 ms tick was
+        assert 70.0 <= c["rtt_ms_median"] <= 70.0 + 2 * 10.0 + 5.0
+        assert c["companion"] == {"compensate_delay": c["compensation"], "trajectory": "helix",
                                   "state_filter": "kalman" if c["compensation"] else "none"}
-    assert report["flight_s"] == FLIGHT_S and report["delays_ms"] == [50] and report["seed"] == 3
+        assert c["error_failures"] == len(c["error_log"]) == 0      # 1.5 s: all transient
+        assert c["failed"] is bool(c["releases"]) and (c["failure"] is None) is not c["failed"]
+    assert report["flight_s"] == FLIGHT_S and report["delays_ms"] == [35] and report["seed"] == 3
+    assert report["trajectories"] == ["helix"] and report["release_error_m"] == 1.0
+    assert report["transient_s"] == 5.0 and report["failed_cells"] == sum(c["failed"] for c in cells)
 
 
 @pytest.mark.integration
@@ -69,12 +80,40 @@ def test_a_cell_is_deterministic(tmp_path):
     assert n >= 1
     ctl = tmp_path / "controller.yaml"
     ctl.write_text(text)
-    spec = CellSpec(100, True, flight_s=1.0, seed=5, overrides=(("controller_file", str(ctl)),))
+    spec = CellSpec(105, True, flight_s=1.0, seed=5, overrides=(("controller_file", str(ctl)),),
+                    trajectory="helix")
     first, again = run_cell(spec), run_cell(spec)
     for c in (first, again):
         c.pop("wall_s")
     assert first["active_s"] > 0.5 and first["solves_cut_by_time_budget"] == 0
     assert again == first
+
+
+def test_the_default_grid_is_off_the_tick_and_flies_both_missions_both_ways():
+    assert DELAYS_MS == (0, 35, 70, 105, 143) and set(QUICK_DELAYS_MS) <= set(DELAYS_MS)
+    assert all(d % 50 for d in DELAYS_MS if d)                 # none a whole 50 ms tick
+    cells = cells_for(QUICK_DELAYS_MS)
+    assert TRAJECTORIES == ("sine", "helix")
+    assert {(c.trajectory, c.delay_ms, c.compensation) for c in cells} == \
+        {(t, d, comp) for t in TRAJECTORIES for d in QUICK_DELAYS_MS for comp in (False, True)}
+    assert len(cells) == 2 * 2 * len(QUICK_DELAYS_MS)
+
+
+def test_an_error_above_1_m_after_the_transient_fails_each_engagement_once():
+    """sitl/campaign/spec.py's rule: after 5 s of its mission an error above 1 m is a failure."""
+    first, second = 10.0, 30.0                 # two engagements' mission starts
+    samples = [(first + 1.0, first, 3.0),      # in the transient: not judged
+               (first + 5.0, first, 1.0),      # at the limit: not above it
+               (first + 6.0, first, 1.2),      # the failure
+               (first + 7.0, first, 2.0),      # the same engagement again: counted once
+               (second + 4.9, second, 5.0),    # the second engagement's transient
+               (second + 5.5, second, 0.3),
+               (second + 8.0, second, math.nan)]   # not finite: above
+    got = error_failures(samples)
+    assert got[0] == (first + 6.0, 1.2)
+    assert got[1][0] == second + 8.0 and math.isnan(got[1][1]) and len(got) == 2
+    assert error_failures(samples, limit=10.0) == [(second + 8.0, got[1][1])]
+    assert error_failures(samples, transient=0.0)[0] == (first + 1.0, 3.0)
 
 
 @pytest.mark.parametrize("argv,words", [
@@ -86,6 +125,7 @@ def test_a_cell_is_deterministic(tmp_path):
     (["--max-rtt", "0"], ["--max-rtt", "[0.01, 5]"]),
     (["--json", "/proc/nope/l.json"], ["--json", "/proc/nope"]),
     (["--png", "/tmp"], ["--png", "is a folder"]),
+    (["--trajectories", "circle"], ["--trajectories", "'circle'"]),
 ])
 def test_bad_arguments_are_one_line_and_exit_2(argv, words, capsys):
     with pytest.raises(SystemExit) as exc:

@@ -96,10 +96,10 @@ web:                            # the companion's own web page (companion/web), 
   token: null                   # changing the mission or a setting from the page needs this token (>= 16
                                 # characters; null: no changes from the page). Release never needs it
 estimator:
-  filter: none                  # none: the gated samples as they are (companion/estimation/gates.py); kalman: a Kalman
+  filter: kalman                # none: the gated samples as they are (companion/estimation/gates.py); kalman: a Kalman
                                 # filter on the vehicle model behind the same gates (companion/estimation/kalman.py):
                                 # each sample fused at its own time, velocities between 5 Hz DVL fixes
-  compensate_delay: false       # true: the controller starts from the state predicted over the telemetry ->
+  compensate_delay: true        # true: the controller starts from the state predicted over the telemetry ->
                                 # actuation delay (half the TIMESYNC round trip + half a control period)
   velocity_check: false         # true: also check the horizontal position's change against the integral of its
                                 # velocity over 20 s (companion/estimation/crosscheck.py). Off: on ArduSub 4.7
@@ -107,11 +107,11 @@ estimator:
                                 # holding, the size of the slow spoof the check is for. The depth check is always on
   # kalman:                     # filter tuning (companion.estimation.kalman.KalmanTuning; defaults shown), once the
   #                             # loader accepts the key:
-  #   accel_noise: 0.05         # m/s^2/sqrt(Hz): white linear acceleration the model misses
-  #   alpha_noise: 0.05         # rad/s^2/sqrt(Hz): white angular acceleration
-  #   force_walk: 2.0           # N/sqrt(s): random walk of the disturbance forces (current, model error:
+  #   accel_noise: 0.3          # m/s^2/sqrt(Hz): white linear acceleration the model misses
+  #   alpha_noise: 0.3          # rad/s^2/sqrt(Hz): white angular acceleration
+  #   force_walk: 10.0          # N/sqrt(s): random walk of the disturbance forces (current, model error:
   #                             # the L1's sigma; the filter estimates it slowly, the L1 fast)
-  #   torque_walk: 0.5          # N m/sqrt(s): the same for torques (the current's Munk moments)
+  #   torque_walk: 2.0          # N m/sqrt(s): the same for torques (the current's Munk moments)
   #   unknown_force_walk: 50.0  # N/sqrt(s) while the applied wrench is unknown (the pilot flies)
   #   unknown_torque_walk: 5.0  # N m/sqrt(s)
   #   angle_std: 0.005          # rad: ATTITUDE roll, pitch, yaw noise (std)

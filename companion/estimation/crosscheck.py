@@ -13,7 +13,9 @@ vehicle with nothing to see in any one sample. Two cross-checks that such a drif
   ``depth_for``.
 - **Displacement against the integral of velocity.** Over ``drift_window`` s of fresh fixes, the
   change of x, y must match the trapezoidal integral of the reported vx, vy within ``drift_tol``
-  (a DVL's position random walk and its velocity noise, integrated: a few cm over 20 s). A held
+  (a DVL's position random walk and its velocity noise, integrated: a few cm over 20 s). It is
+  judged from ``min_span`` s of fixes on (the tolerance is absolute, and a shorter span
+  integrates less noise, so waiting for a longer one only lets a spoof go further). A held
   fix (a DVL dropout: the same values again) restarts the window, since nothing is measured then.
   This one is off in the service unless ``estimator.velocity_check`` says so: on ArduSub 4.7 SITL
   the EKF's LOCAL_POSITION_NED moved 0.7-0.8 m per 20 s more than its own velocity while the
@@ -41,13 +43,15 @@ class PositionCrossCheck:
 
     def __init__(self, *, density: float = 1000.0, depth_tol: float = 0.3, depth_for: float = 1.0,
                  calibration_samples: int = 10, drift_window: float = 20.0, drift_tol: float = 0.3,
-                 max_gap: float = 1.0, hold: float = 5.0, velocity_check: bool = True) -> None:
+                 max_gap: float = 1.0, hold: float = 5.0, velocity_check: bool = True,
+                 min_span: float = 2.0) -> None:
         self.density = density
         self.depth_tol = depth_tol
         self.depth_for = depth_for
         self.calibration_samples = calibration_samples
         self.drift_window = drift_window
         self.drift_tol = drift_tol
+        self.min_span = min_span
         self.max_gap = max_gap
         self.hold = hold
         self.velocity_check = velocity_check
@@ -125,7 +129,7 @@ class PositionCrossCheck:
         while fixes[-1][0] - fixes[0][0] > self.drift_window:
             fixes.popleft()
             self._integral.popleft()
-        if fixes[-1][0] - fixes[0][0] < 0.5 * self.drift_window:
+        if fixes[-1][0] - fixes[0][0] < self.min_span:
             return
         t0, x0, y0, _, _ = fixes[0]
         ix0, iy0 = self._integral[0]

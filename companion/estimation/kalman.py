@@ -129,10 +129,10 @@ def delay_estimate(rtt_s: float | None, period: float, *, compute_s: float = 0.0
 class KalmanTuning:
     """Noise densities and standard deviations of the filter (``estimator.kalman`` keys)."""
 
-    accel_noise: float = 0.05       # m/s^2/sqrt(Hz): white linear acceleration the model misses
-    alpha_noise: float = 0.05       # rad/s^2/sqrt(Hz): white angular acceleration
-    force_walk: float = 2.0         # N/sqrt(s): random walk of the disturbance forces (the current)
-    torque_walk: float = 0.5        # N m/sqrt(s): random walk of the disturbance torques
+    accel_noise: float = 0.3        # m/s^2/sqrt(Hz): white linear acceleration the model misses
+    alpha_noise: float = 0.3        # rad/s^2/sqrt(Hz): white angular acceleration
+    force_walk: float = 10.0        # N/sqrt(s): random walk of the disturbance forces (the current)
+    torque_walk: float = 2.0        # N m/sqrt(s): random walk of the disturbance torques
     unknown_force_walk: float = 50.0   # N/sqrt(s) while the applied wrench is unknown (not flying)
     unknown_torque_walk: float = 5.0   # N m/sqrt(s)
     angle_std: float = 0.005        # rad: ATTITUDE roll, pitch, yaw

@@ -197,6 +197,12 @@ class EngageGates:
         mode = self.supervisor.mode
         att_age, pos_age = gates.ages(now)
         limits_ok, why = self.limits(x, mode is Mode.ACTIVE)
+        if limits_ok and session.kalman is not None:
+            # the limits hold for the samples too: a push the filter refuses as an outlier
+            # (a sudden downdraft) is still the vehicle's depth
+            raw = gates.state()
+            if np.all(np.isfinite(raw)):
+                limits_ok, why = self.limits(raw, mode is Mode.ACTIVE)
         if mode is Mode.ACTIVE and gates.reboots != flight.reboots_at_engage:
             limits_ok, why = False, "autopilot rebooted (time_boot_ms restarted)"
         if session.kalman is not None:     # the filter's own last fused samples must be fresh too

@@ -316,7 +316,7 @@ class Flight:
             if result.solved:
                 self.counters.solver_failures += 1
                 self._failed_solves += 1
-            has_plan = self.controller.nmpc.fallback(t) is not None
+            has_plan = self.controller.nmpc.fallback(t + self.lookahead) is not None
             if not has_plan or self._failed_solves > self.cfg.max_failed_solves:
                 return self._fail(report, f"solver status {result.status} "
                                   f"({self._failed_solves} in a row, plan {'left' if has_plan else 'none'})")

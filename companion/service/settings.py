@@ -65,8 +65,8 @@ class CompanionConfig:
     stall_after: float = 0.25            # s between two ticks while ACTIVE = the companion stalled
     output_latency: float = 0.25         # s: command -> vehicle -> report, for the output check
     max_rtt: float = 0.4                 # s: link round trip (TIMESYNC) above which the companion releases
-    state_filter: str = "none"           # estimator.filter: none (the gated samples) | kalman (companion.estimation.kalman)
-    compensate_delay: bool = False       # estimator.compensate_delay: predict over the telemetry -> actuation delay
+    state_filter: str = "kalman"         # estimator.filter: none (the gated samples) | kalman (companion.estimation.kalman)
+    compensate_delay: bool = True        # estimator.compensate_delay: predict over the telemetry -> actuation delay
     velocity_check: bool = False         # estimator.velocity_check: displacement against the velocity's integral
     kalman: object = field(repr=False, compare=False, default=None)   # estimator.kalman tuning (KalmanTuning)
     web_enabled: bool = True             # web.enabled: the companion's own page (companion.web)
@@ -187,8 +187,8 @@ _FIELDS: dict[str, tuple[str, str, object]] = {
     "controller_preset": ("controller", "preset", lambda s, k: s.string(k, "realtime")),
     "use_l1": ("controller", "l1", lambda s, k: s.boolean(k, True)),
     "max_failed_solves": ("controller", "max_failed_solves", lambda s, k: s.integer(k, 0, 20, 3)),
-    "state_filter": ("estimator", "filter", lambda s, k: s.choice(k, FILTERS, "none")),
-    "compensate_delay": ("estimator", "compensate_delay", lambda s, k: s.boolean(k, False)),
+    "state_filter": ("estimator", "filter", lambda s, k: s.choice(k, FILTERS, "kalman")),
+    "compensate_delay": ("estimator", "compensate_delay", lambda s, k: s.boolean(k, True)),
     "velocity_check": ("estimator", "velocity_check", lambda s, k: s.boolean(k, False)),
     "web_enabled": ("web", "enabled", lambda s, k: s.boolean(k, True)),
     "web_host": ("web", "host", _web_host),

@@ -21,6 +21,7 @@ from companion.estimation.kalman import (
     parse_tuning,
 )
 from companion.model import Rzyx, rk4
+from companion.vehicle.ardusub import GUIDED
 
 DT = 0.005          # truth step (s)
 TICK = 0.05         # the companion's 20 Hz
@@ -186,15 +187,18 @@ def test_the_documented_tuning_block_parses_to_the_defaults(tmp_path):
 @pytest.mark.integration
 def test_steady_state_errors_against_the_truth(vehicle, run):
     """Realistic noise, DVL fixes at 5 Hz, latency both ways, a current the filter does not
-    know. Measured (mean norm, estimate vs raw samples at the tick): position 0.006 vs 0.068 m,
-    angles 0.0010 vs 0.022 rad, velocity 0.017 vs 0.030 m/s, rates 0.011 vs 0.015 rad/s."""
+    know. Measured (mean norm, estimate vs raw samples at the tick) with the shipped tuning:
+    position 0.006 vs 0.068 m, angles 0.0010 vs 0.022 rad, velocity 0.021 vs 0.030 m/s, rates
+    0.015 vs 0.015 rad/s. (The tighter tuning before issue 22, accel_noise 0.05 and alpha_noise
+    0.05, gave 0.017 m/s and 0.011 rad/s here, with an exact model, but refused the fixes of a
+    vehicle whose model is 15 % off and lost its position: the rates now follow the samples.)"""
     kf = KalmanEstimator(vehicle)
     out = fly(kf, run, cmd_latency=0.03)
     est, raw = errors(run, out)
     assert est[0] < 0.015 and est[0] < 0.25 * raw[0]
     assert est[1] < 0.002 and est[1] < 0.2 * raw[1]
     assert est[2] < 0.025 and est[2] < 0.8 * raw[2]
-    assert est[3] < 0.013 and est[3] < 0.85 * raw[3]
+    assert est[3] < 0.017 and est[3] < 1.1 * raw[3]
     assert kf.rejected == 0 and kf.ready
     # 9 in 10 position messages repeat a held fix: only their depth is fused
     assert kf.pos.held == pytest.approx(0.9 * (kf.pos.fused + 1), rel=0.02)
@@ -204,11 +208,11 @@ def test_steady_state_errors_against_the_truth(vehicle, run):
 
 @pytest.mark.integration
 def test_without_the_applied_wrench_the_estimate_is_worse(vehicle, run):
-    """The wrench history is what the prediction stands on (measured: velocity 0.017 / 0.030 m/s,
-    rates 0.011 / 0.025 rad/s with / without it: the disturbance state then carries the thrust)."""
+    """The wrench history is what the prediction stands on (measured: velocity 0.021 / 0.030 m/s,
+    rates 0.015 / 0.021 rad/s with / without it: the disturbance state then carries the thrust)."""
     with_w = errors(run, fly(KalmanEstimator(vehicle), run, cmd_latency=0.03))[0]
     without = errors(run, fly(KalmanEstimator(vehicle), run, feed_wrench=False))[0]
-    assert without[2] > 1.5 * with_w[2] and without[3] > 2 * with_w[3]
+    assert without[2] > 1.3 * with_w[2] and without[3] > 1.2 * with_w[3]
 
 
 @pytest.mark.integration
@@ -394,14 +398,14 @@ def test_timesync_answers_travel_the_delayed_link(sensors):
 # -- one lockstep flight on the realistic sensors -------------------------------------------------
 @pytest.mark.integration
 def test_lockstep_flight_estimate_beats_the_raw_samples():
-    """The companion flies the sine on the realistic profile (its controller on the raw
-    samples: the service is not wired to the filter yet); the filter is fed alongside, as the
-    service will: every sample the gated store accepts, at its vehicle stamp on the companion
-    clock, and the delivered wrench of each command. Against the emulator's truth at the tick,
-    measured over the last 10 of 12 s: position 0.016 vs 0.096 m, velocity 0.05 vs 0.24 m/s
-    (mean norms). TIMESYNC in lockstep measures 0.1 s (the companion reads only at its 50 ms
-    ticks; the link is 0.06-0.08 s), so the sample times map 10-17 ms late and the wrench by
-    rtt / 2 = 50 ms: consistently, as both come from the same round trip."""
+    """The companion flies the sine on the realistic profile (on its own filter, the default);
+    a second filter is fed alongside as the service feeds its own: every sample the gated store
+    accepts, at its vehicle stamp on the companion clock, and the delivered wrench of each
+    command. Against the emulator's truth at the tick, measured over the last 10 of 12 s:
+    position 0.015 vs 0.094 m, velocity 0.029 vs 0.021 m/s (mean norms). The raw velocity is
+    good here (an exact model, a smooth flight on the filter); the filter's, tuned for a model
+    that is up to 40 % off (issue 22), follows the samples within 1.5 times their error, while
+    its position, between 5 Hz fixes and over the latency, is six times better."""
     from companion.safety.supervisor import Mode
     from sitl.harness.lockstep import flight
 
@@ -426,7 +430,7 @@ def test_lockstep_flight_estimate_beats_the_raw_samples():
         store.on_attitude, store.on_position = on_attitude, on_position
         f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
         f.gcs.arm()
-        f.gcs.set_mode(4)                                     # GUIDED engages the companion
+        f.gcs.set_mode(GUIDED)                                # GUIDED engages the companion
         f.run_until(lambda r: r.mode is Mode.ACTIVE and comp.output.ready, 3.0)
         alloc = comp.allocator
         real_w2p = alloc.wrench_to_pwm
@@ -451,7 +455,7 @@ def test_lockstep_flight_estimate_beats_the_raw_samples():
     print(f"lockstep: position {est_pos:.3f} vs {raw_pos:.3f} m, velocity {est_vel:.3f} vs "
           f"{raw_vel:.3f} m/s, rtt {rtt}, rejected {kf.reasons}, held {kf.pos.held}")
     assert rtt is not None and rtt > 0.05          # TIMESYNC now measures the delayed link
-    assert est_pos < raw_pos and est_vel < raw_vel
+    assert est_pos < 0.3 * raw_pos and est_vel < 1.5 * raw_vel
     # the raw-fed controller's engage transient (roll torques up to 30 N m, changing each tick
     # while the sample times carry lockstep's 10-17 ms offset error) leaves a few refused
     # attitude samples (measured 19 of ~600)
@@ -467,7 +471,7 @@ def _fly(filter_, seconds=20.0, **overrides):
                 state_filter=filter_, trajectory="sine", **overrides) as f:
         f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
         f.gcs.arm()
-        f.gcs.set_mode(4)
+        f.gcs.set_mode(GUIDED)
         f.run_until(lambda r: r.mode is Mode.ACTIVE and r.x_ref is not None, 10.0)
         errs = []
         for _ in range(int(seconds / f.period)):

@@ -97,7 +97,7 @@ def test_release_causes_end_neutral_and_restored(cause):
 
 
 def _fake_failure(kind):
-    def step(t, x):
+    def step(t, x, disturbance=None):
         z = np.zeros(6)
         if kind == "solver":
             return ControlResult(z, z, z, z, False, "Maximum_Iterations_Exceeded", 1.0, solved=True)
@@ -139,9 +139,9 @@ def test_single_failed_solve_is_bridged_by_the_previous_plan():
         fail = _fake_failure("solver")
         calls = {"n": 0}
 
-        def flaky(t, x):
+        def flaky(t, x, disturbance=None):
             calls["n"] += 1
-            res = real_step(t, x)          # keeps the plan and L1 going
+            res = real_step(t, x, disturbance)   # keeps the plan and L1 going
             if calls["n"] == 1:
                 return ControlResult(res.tau, res.tau_b, res.tau_l1, res.sigma_hat, False,
                                      "Maximum_Iterations_Exceeded", res.solve_ms, solved=True)
@@ -162,11 +162,14 @@ def test_single_failed_solve_is_bridged_by_the_previous_plan():
 
 @pytest.mark.integration
 def test_depth_limit_releases():
-    """A mission that fits (a hold at 12 m, max_depth 12.6 m), then the vehicle is pushed below
-    the limit (as a strong downdraft would): release to neutral."""
+    """A mission that fits (a hold at 12 m, max_depth 12.6 m), then the vehicle is kicked below
+    the limit (5 m/s down at once: a jump in depth would be refused). The filter refuses such a
+    kick as an outlier (its samples then go stale within stale_after, 0.3 s); the limits are
+    judged on the gated samples as well, which cross 12.6 m within 0.2 s: release to neutral on
+    the depth."""
     with flight(max_depth=12.6, trajectory="hold") as f:
         engage(f)
-        f.emu.plant.x[8] += 3.0          # a 3 m/s push down: a jump in depth would be refused
+        f.emu.plant.x[8] += 5.0
         f.run_until(lambda r: r.mode is not Mode.ACTIVE, 5.0)
         assert f.companion.supervisor.release_cause.startswith("limit: depth")
         start = len(f.thruster_pwm) - 1

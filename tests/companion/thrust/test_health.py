@@ -234,8 +234,8 @@ def _lockstep(motor=None, T=0.0, seconds=35.0):
         named = []
         inner = comp.controller.step
 
-        def step(t, x):
-            r = inner(t, x)
+        def step(t, x, disturbance=None):
+            r = inner(t, x, disturbance)
             m = det.update(t, r.sigma_hat, comp.allocator.thrusts(r.tau), r.tau)
             if m is not None:
                 named.append((m, f.emu.time))

@@ -22,8 +22,9 @@
   fed with each tick's wrench acting ``command_delay(rtt)`` later, and the NMPC starts from
   ``kf.state(t + lookahead)`` with the reference at ``t + lookahead``, ``lookahead =
   delay_estimate(rtt, period)`` (``kalman``; 0 for ``kalman_no_lookahead``), where ``rtt`` is
-  what TIMESYNC measures in the service: the profile's telemetry + command latencies, twice
-  ``delay_s`` and one tick (the reply waits for the next tick to be read). As in the service
+  what TIMESYNC measures in the service: the profile's telemetry + command latencies and twice
+  ``delay_s`` (the link's two ways; the service times each message at its arrival, not at
+  the next tick). As in the service
   before engage, the vehicle streams for :data:`PREROLL_S` at its start pose with the wrench
   unknown;
 - the actuators as the companion has them (companion/service/flight.py): the vehicle file's
@@ -45,8 +46,8 @@
   (``thruster_named_t_s``, NaN: never). The plain NMPC has no L1 (``sigma_hat`` is zero), so
   it never finds one;
 - the L1's interface of the companion (companion/control/controller.py): with a filter, every
-  step gets ``disturbance=`` the filter's estimate, and the L1's bandwidth is set from the
-  measured one-way delay (``set_delay(command_delay(rtt))``), each where the controller has it.
+  step gets ``disturbance=`` the filter's estimate, and the L1's bandwidth is bounded by the
+  measured delay (``set_delay(compensation_delay(rtt, period))``), as the service does.
 
 Every row also says whether the run asked for the possible (:func:`feasibility`): the wrench
 the *truth* vehicle needs along the reference, in the current, over the judged window (t >=
@@ -68,7 +69,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import inspect
 import logging
 import math
 import time
@@ -78,6 +78,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from companion.control.controller import ControllerConfig, TrackingController, load_controller_config
+from companion.control.l1 import compensation_delay
 from companion.service.companion import at_rate
 from companion.service.flight import Counters, Flight
 from companion.estimation.kalman import KalmanEstimator, TickBatch, command_delay, delay_estimate
@@ -401,7 +402,7 @@ def _fly(spec: RunSpec) -> dict:
     att_every = max(1, int(round(1.0 / (comp.attitude_hz * h))))      # stream periods in steps
     pos_every = max(1, int(round(1.0 / (comp.position_hz * h))))
     # the link: what TIMESYNC measures (both ways + the tick's wait) and what the companion derives
-    rtt = profile.telemetry_latency_s + profile.command_latency_s + 2.0 * spec.delay_s + dt
+    rtt = profile.telemetry_latency_s + profile.command_latency_s + 2.0 * spec.delay_s
     lookahead = delay_estimate(rtt, dt) if spec.estimator == "kalman" else 0.0
     streams = None if plain else _Streams(profile, profile.telemetry_latency_s + spec.delay_s,
                                           1.0 / profile.position_rate_hz if profile.position_model
@@ -424,7 +425,7 @@ def _fly(spec: RunSpec) -> dict:
 
     ctrl = _controller(spec.preset, spec.rate_hz, spec.trajectory, spec.controller == "l1_nmpc")
     watch = _watch(spec.battery_v, spec.rate_hz, ctrl)
-    with_disturbance = kf is not None and "disturbance" in inspect.signature(ctrl.step).parameters
+    with_disturbance = kf is not None
     plant = Plant(perturbed(nominal, spec.model_factors), cond, physics_dt=PHYSICS_DT,
                   seed=spec.noise_seed, x0=x0)
     latest = {"attitude": None, "position": None}
@@ -492,12 +493,11 @@ def _fly(spec: RunSpec) -> dict:
                 ctrl.reset(x)
                 # as the mission's start (flight.py): the vehicle's thrusters, none failed yet
                 ctrl.set_thrusters(watch.allocator.cfg)
-                if hasattr(ctrl, "set_delay"):
-                    ctrl.set_delay(command_delay(rtt))
+                if with_disturbance:
+                    ctrl.set_delay(compensation_delay(rtt, dt))
             t_ctrl = float(t[k]) + lookahead
             if with_disturbance:
-                d = kf.disturbance
-                r = ctrl.step(t_ctrl, x, disturbance=d() if callable(d) else d)
+                r = ctrl.step(t_ctrl, x, disturbance=kf.disturbance)
             else:
                 r = ctrl.step(t_ctrl, x)
         if r is None:

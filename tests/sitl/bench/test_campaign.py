@@ -392,9 +392,9 @@ def test_the_kalman_path_is_flown_as_the_service_flies_it(monkeypatch) -> None:
 
     real_step = sim.TrackingController.step
 
-    def step(self, t, x):
+    def step(self, t, x, disturbance=None):
         calls["step"].append(t)
-        return real_step(self, t, x)
+        return real_step(self, t, x, disturbance)
 
     monkeypatch.setattr(sim, "KalmanEstimator", Spy)
     monkeypatch.setattr(sim.TrackingController, "step", step)

@@ -29,6 +29,7 @@ BENCHES: dict[str, str] = {
     "mission": "sitl.bench.mission",
     "campaign": "sitl.bench.campaign",
     "l1-delay": "sitl.bench.l1_delay",
+    "agreement": "sitl.bench.agreement",
 }
 
 

@@ -67,7 +67,7 @@ from companion.model import load_vehicle
 from companion.thrust.thrusters import ThrusterConfig, load_thrusters
 from sitl.emulator.ardusub import MODES, N_RC, ArduSub, RcInputConfig, StandinGains
 from sitl.emulator.commands import MAV_CMD_LOCKSTEP_ADVANCE, CommandsMixin
-from sitl.world.disturbances import load_condition
+from sitl.world.disturbances import Condition, load_condition
 from sitl.emulator.missions import MissionProtocol, origin_message
 from sitl.emulator.params import ParamStore, load_profile
 from sitl.world.battery import Battery, BatteryModel
@@ -492,7 +492,8 @@ class Emulator(StreamsMixin, CommandsMixin):
 
     ``listen``: endpoints (default: config ``network.listen``, i.e. tcp:127.0.0.1:5760; port 0 =
     ephemeral, see :attr:`ports`). ``gcs``: a UDP GCS to send to. ``scenario``: a disturbance
-    condition name. ``params``: parameter overrides (canonical or profile names), applied after
+    condition name, or a :class:`~sitl.world.disturbances.Condition` itself (e.g. a current of
+    any speed and direction, as a campaign run has). ``params``: parameter overrides (canonical or profile names), applied after
     the ``params_file``. ``physical_directions``: the motors' real directions (default: the
     MOT_n_DIRECTION values at construction). ``failed_thrusters``: motors that give no thrust.
     ``fail_thruster``: failures during the run, ``(motor, t, mode)`` or ``"MOTOR@T[:MODE]"``
@@ -509,7 +510,7 @@ class Emulator(StreamsMixin, CommandsMixin):
 
     def __init__(self, *, config: SitlConfig | str | os.PathLike[str] | None = None,
                  listen: Sequence[str] | None = None, gcs: str | None = None,
-                 scenario: str = "none", speed: float = 1.0, lockstep: bool = False,
+                 scenario: "str | Condition" = "none", speed: float = 1.0, lockstep: bool = False,
                  params_file: str | os.PathLike[str] | None = None, profile: str = "4.5",
                  seed: int = 0, params: Mapping[str, float] | None = None,
                  physical_directions: Sequence[int] | None = None,
@@ -526,7 +527,7 @@ class Emulator(StreamsMixin, CommandsMixin):
         self.speed = float(speed)
         self.lockstep = bool(lockstep)
         self.dt = 1.0 / cfg.rate_hz
-        self.scenario = scenario
+        self.scenario = scenario.name if isinstance(scenario, Condition) else scenario
         # vehicle, thrusters, parameters
         self.vehicle = load_vehicle(cfg.vehicle)
         thr = load_thrusters(cfg.vehicle)
@@ -560,7 +561,8 @@ class Emulator(StreamsMixin, CommandsMixin):
         self.sub = ArduSub(self.params, cfg.rc, pilot_failsafe=cfg.pilot_failsafe,
                            standin=cfg.standin)
         # the world
-        condition = load_condition(scenario, cfg.conditions)
+        condition = scenario if isinstance(scenario, Condition) \
+            else load_condition(scenario, cfg.conditions)
         x_init = np.asarray(cfg.x0 if x0 is None else x0, dtype=float)
         if x_init.shape != (12,) or not np.all(np.isfinite(x_init)):
             raise ConfigError(f"x0 = {list(x0 or [])!r}: must be 12 finite numbers [eta, nu]")

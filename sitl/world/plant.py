@@ -94,6 +94,12 @@ class Plant:
             return 1.0
         return submerged_fraction(self.x[2], self.surface_z, self.hull_height)
 
+    def set_condition(self, condition: Condition, seed: int = 0) -> None:
+        """From the next step on, the water of ``condition`` (e.g. a current switched on when a
+        bench's run starts; a new :class:`Disturbance` drawing from ``seed``)."""
+        self.condition = condition
+        self.disturbance = Disturbance(condition, seed)
+
     def step(self, tau: np.ndarray) -> np.ndarray:
         """Advance one physics step with the body wrench ``tau`` held constant."""
         tau = np.asarray(tau, dtype=float).reshape(NU)

@@ -142,9 +142,10 @@ CONDITIONS: tuple[Condition, ...] = (
 )
 
 #: the CI subset (10 s flights): both missions and profiles, delays off the tick, a current of
-#: 0.8 m/s and a dead motor, each agreeing in the full bench
+#: 0.8 m/s and a dead motor, each agreeing in the full bench (the realistic profile's noise and
+#: most dead-motor runs do not agree draw for draw: the bench prints them)
 QUICK: tuple[Condition, ...] = tuple(dataclasses.replace(c, duration_s=QUICK_S) for c in (
-    CONDITIONS[1], CONDITIONS[2], CONDITIONS[7], CONDITIONS[8], CONDITIONS[5]))
+    CONDITIONS[1], CONDITIONS[2], CONDITIONS[10], CONDITIONS[12], CONDITIONS[5]))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -101,10 +101,11 @@ def run(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     overrides = dict(trajectory=args.trajectory, controller_preset=args.preset,
                      use_l1=False if args.no_l1 else None)
-    if args.sensors != "ideal":
-        # a vehicle with a DVL, latency and thruster lag: the filter and the delay compensation
-        # (config/companion.yaml estimator: the setting for such a vehicle, opt-in)
-        overrides.update(state_filter="kalman", compensate_delay=True)
+    if args.sensors == "ideal":
+        # the paper's exact state at 50 Hz with nothing late: the special case that flies the
+        # samples as they are (config/companion.yaml ships the filter and the delay compensation
+        # a real vehicle needs)
+        overrides.update(state_filter="none", compensate_delay=False)
     load_companion_config("companion.yaml", **overrides)   # bad config: one line, before starting
     from sitl.world.disturbances import load_condition
 

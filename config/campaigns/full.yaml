@@ -3,17 +3,13 @@
 # Flown as the companion flies: the Kalman filter + delay compensation (estimator: kalman) at
 # companion.yaml's loop.rate_hz (rate_hz not set: 20 Hz). Drawn over the companion's working range: 0-0.15 s extra delay each way (link.
 # max_rtt 0.4 s), 0-0.8 m/s of current, failed thruster none / 1 / 5, both sensor profiles.
-# Cost: ~0.7 s CPU a run (20 runs measured), the whole campaign ~12-15 min on 1 worker.
-# Flown through the companion's allocation at the vehicle file's 16 V (battery_v); each row says
-# whether the run was feasible (the truth vehicle's wrench within its working thrusters).
-# Measured after (--only 0-1007/12, the nmpc rows): 53/84 failed, 34/64 of the feasible ones;
-# before (the +-50 box, B diag(alive) B+ tau): 56/84.
-# Where it breaks (a 41-run slice, --only 0-1007/25): 10/21 ideal-sensor and 15/20 realistic runs
-# failed: on realistic sensors 7/8 runs with a dead vertical thruster (5) and, of the others,
-# all 8 with a current above ~0.35 m/s (the 4 below pass, at delays up to 0.13 s): the filter
-# loses the position under a strong current (its attitude re-initialisations reset the
-# disturbance estimate), while delay alone (0-0.15 s) no longer breaks it. Before (the
-# controller at 200 Hz on the raw samples, delay 0-0.08 s): 6/21 and 17/20.
+# Flown through the companion's allocation at the vehicle file's 16 V (battery_v), the thruster
+# watch re-planning, the service's round trip; each row says whether the run was feasible (the
+# truth vehicle's wrench within its working thrusters' T200 bounds).
+# Measured (issue 22, 2 workers, 758 s): 390/1008 failed (NMPC 40 %, L1 + NMPC 37 %), 242/808 of
+# the feasible ones (32 % / 28 %); all eight thrusters 7-8 % of the feasible runs, motor 1 dead
+# 21-23 %, motor 5 dead 74-87 %. Before (the +-50 box, B diag(alive) B+ tau, the one-sample L1 on
+# the look-ahead state, the tight filter tuning): 690/1008 (64 % / 73 %).
 name: full
 master_seed: 16
 duration_s: 10                 # 5 s transient + 5 s judged (most releases come at 5 s)

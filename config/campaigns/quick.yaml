@@ -7,6 +7,8 @@
 # or a dead thruster 5; the same file on the raw samples at 200 Hz (before): 36/48.
 # Through the companion's allocation at 16 V with its thruster watch: 25/48 (l1_nmpc 13, nmpc
 # 12), every run feasible; no motor dead from the start was named (failure_t_s: 0).
+# With the L1 on the filter's disturbance estimate and the filter tuned for model error
+# (issue 22): 12/48 (6 per controller), 70 s on 2 workers.
 name: quick
 master_seed: 16
 duration_s: 10

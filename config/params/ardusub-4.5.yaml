@@ -48,5 +48,5 @@ params:
   SR{n}_POSITION:   {n: [0, 3], type: INT16, default: 3}       # GLOBAL_POSITION_INT, LOCAL_POSITION_NED
   SR{n}_EXTRA1:     {n: [0, 3], type: INT16, default: 10}      # ATTITUDE
   SR{n}_EXTRA2:     {n: [0, 3], type: INT16, default: 10}      # VFR_HUD
-  SR{n}_EXTRA3:     {n: [0, 3], type: INT16, default: 3}       # (no message of this group is emulated)
+  SR{n}_EXTRA3:     {n: [0, 3], type: INT16, default: 3}       # BATTERY_STATUS (the pack, sitl/world/battery.py)
   SR{n}_PARAMS:     {n: [0, 3], type: INT16, default: 0}

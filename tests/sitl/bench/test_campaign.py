@@ -399,7 +399,7 @@ def test_the_kalman_path_is_flown_as_the_service_flies_it(monkeypatch) -> None:
     monkeypatch.setattr(sim, "KalmanEstimator", Spy)
     monkeypatch.setattr(sim.TrackingController, "step", step)
     row = sim.fly(s)
-    rtt = 0.03 + 0.03 + 2 * 0.05 + 0.05            # the realistic profile's latencies each way
+    rtt = 0.03 + 0.03 + 2 * 0.05    # the link's two ways, as TIMESYNC measures them (at arrival)
     look = delay_estimate(rtt, 0.05)
     ticks = [k * 0.05 for k in range(40)]
     assert calls["step"] == pytest.approx([t + look for t in ticks])

@@ -25,7 +25,9 @@ from companion.control.controller import load_controller_config
 from companion.vehicle.link import Link
 from companion.model import load_vehicle
 from companion.service.settings import load_companion_config
+from companion.safety.causes import Cause
 from companion.safety.supervisor import Mode
+from companion.vehicle.ardusub import GUIDED
 from sitl.link_faults.proxy import DOWN, INTERESTING_IDS, build_frame, mutate_frame, proxied_flight
 from sitl.emulator.server import mavlink2
 from sitl.harness.clients import MavClient, running_emulator
@@ -146,7 +148,7 @@ def test_companion_tick_survives_fuzz_in_flight():
     with proxied_flight() as f:
         f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
         f.gcs.arm()
-        f.gcs.set_mode(4)
+        f.gcs.set_mode(GUIDED)
         f.run_until(lambda r: r.mode is Mode.ACTIVE and f.companion.output.ready, 3.0)
         modes = []
         # vehicle telemetry with random content (a random HEARTBEAT would just disarm it: the
@@ -165,7 +167,14 @@ def test_companion_tick_survives_fuzz_in_flight():
                     assert np.all(rep.pwm == 1500)
 
         inject()
-        assert modes.count(Mode.ACTIVE) >= 30, modes     # the fuzz ran while in control
+        # frames forging the vehicle's own system and component (1/1, random sequence numbers)
+        # are a second vehicle to the identity watch (companion/safety/identity.py), which
+        # releases on them by design; how many land inside its 2 s window depends on how they
+        # interleave with the vehicle's own frames (the CI machine's timing). So: either the fuzz
+        # ran in control throughout, or the companion left control for that reason alone.
+        active = modes.count(Mode.ACTIVE)
+        cause = f.companion.supervisor.release_kind
+        assert active >= 30 or (cause is Cause.VEHICLE_IDENTITY and active >= 5), (active, cause)
         f.step(10)
         thr = np.array(f.thruster_pwm)
         assert np.all((thr == 0) | ((thr >= 1100) & (thr <= 1900)))

@@ -68,6 +68,7 @@ import numpy as np
 
 from companion.ui import cliargs
 from sitl.bench import json_safe, quiet_logs
+from sitl.campaign.spec import RELEASE_ERROR_M, TRANSIENT_S
 
 __all__ = ["HELP", "Condition", "CONDITIONS", "QUICK", "Verdict", "run_spec", "lockstep_setup",
            "held_battery", "judge", "agree", "fly_sim", "fly_lockstep", "compare", "table",
@@ -77,8 +78,6 @@ HELP = ("the campaign's fast loop against the real companion in lockstep on the 
         "(delays off the tick, sine and helix, ideal and realistic sensors, currents to 0.8 m/s, a "
         "dead motor): same pass / fail and error after the transient within 10 %% or 5 cm")
 
-#: the campaign's failure rule (sitl/campaign/spec.py defaults)
-RELEASE_ERROR_M, TRANSIENT_S = 1.0, 5.0
 #: the agreement tolerance on the mean error after the transient: relative, absolute (m)
 REL_TOL, ABS_TOL = 0.10, 0.05
 #: where each mission starts in lockstep (m deep): the sine's 10 m up and down, the helix's 20 m climb

@@ -26,11 +26,11 @@ from typing import Iterator
 
 import numpy as np
 
+from sitl.campaign.spec import TRANSIENT_S   # the start transient the statistics exclude, s
+
 __all__ = ["TRANSIENT_S", "error_stats", "format_error_stats", "demo_figure", "style",
            "shade_transient", "REF_STYLE", "NED_LABELS", "DPI"]
 
-#: the start transient excluded from the "after transient" statistics, s
-TRANSIENT_S = 5.0
 #: saved resolution of every figure; the font sizes of :func:`style` are chosen for it
 DPI = 110
 #: the reference, everywhere: dashed, black, drawn above the flown paths

@@ -62,6 +62,7 @@ import numpy as np
 
 from companion.ui import cliargs
 from sitl.bench import json_safe, quiet_logs
+from sitl.campaign.spec import RELEASE_ERROR_M, TRANSIENT_S
 
 __all__ = ["HELP", "CellSpec", "run_cell", "cells_for", "error_failures", "write_json", "write_png",
            "CELL_KEYS", "DELAYS_MS", "QUICK_DELAYS_MS", "TRAJECTORIES", "RELEASE_ERROR_M",
@@ -81,8 +82,6 @@ FULL_FLIGHT_S, QUICK_FLIGHT_S = 60.0, 15.0
 #: sitl.harness.lockstep.DEEP_START's 12 m; the helix climbs 20 m from its start (z = 10 cos(0.1 t)),
 #: which the companion refuses above 20.5 m (the surface + limits.margin 0.5 m)
 START_DEPTH_M = {"sine": 12.0, "helix": 25.0}
-#: the campaign's failure rule (sitl/campaign/spec.py defaults ``release_error_m``, ``transient_s``)
-RELEASE_ERROR_M, TRANSIENT_S = 1.0, 5.0
 SENSORS = "realistic"
 SCENARIO = "current"
 LOSS = 0.1

@@ -71,6 +71,12 @@ import numpy as np
 from companion.config import ConfigError, Section, read_yaml
 from companion.safety.causes import Cause
 
+#: the campaign's judging defaults (``transient_s``, ``release_error_m``): the start transient
+#: not judged (s), and the position error beyond which the pilot takes over (m); the benches
+#: that judge as the campaign does (latency, agreement, figures) take them from here
+TRANSIENT_S = 5.0
+RELEASE_ERROR_M = 1.0
+
 __all__ = ["AXES", "CONTROLLERS", "Axis", "Campaign", "RunSpec", "load_campaign", "run_spec",
            "parse_only", "MODEL_PARAMETERS", "MAX_FAILED_SOLVES", "MAX_TILT_RAD", "ESTIMATORS",
            "TIME_STEP_S", "companion_defaults", "RELEASE_REASONS"]
@@ -312,13 +318,13 @@ def load_campaign(path: str | os.PathLike[str]) -> Campaign:
     _check_rates(axes_sec, axes[list(AXES).index("rate_hz")], presets)
     _check_voltage(axes_sec, axes[list(AXES).index("battery_v")])
     duration = root.number("duration_s", 0.0, 3600.0, lo_open=True)
-    transient = root.number("transient_s", 0.0, 3600.0, 5.0)
+    transient = root.number("transient_s", 0.0, 3600.0, TRANSIENT_S)
     camp = Campaign(
         name=root.string("name", os.path.splitext(os.path.basename(root.file))[0]),
         master_seed=root.integer("master_seed", 0, 2 ** 63 - 1),
         duration_s=duration, seeds=root.integer("seeds", 1, 1_000_000),
         controllers=controllers, presets=presets, axes=tuple(axes),
-        release_error_m=root.number("release_error_m", 0.0, 100.0, 1.0, lo_open=True),
+        release_error_m=root.number("release_error_m", 0.0, 100.0, RELEASE_ERROR_M, lo_open=True),
         transient_s=transient,
         max_failed_solves=root.integer("max_failed_solves", 0, 20, MAX_FAILED_SOLVES),
         max_tilt_rad=root.number("max_tilt_rad", 0.05, 1.5, MAX_TILT_RAD), source=root.file)

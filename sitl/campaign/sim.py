@@ -496,10 +496,7 @@ def _fly(spec: RunSpec) -> dict:
                 if with_disturbance:
                     ctrl.set_delay(compensation_delay(rtt, dt))
             t_ctrl = float(t[k]) + lookahead
-            if with_disturbance:
-                r = ctrl.step(t_ctrl, x, disturbance=kf.disturbance)
-            else:
-                r = ctrl.step(t_ctrl, x)
+            r = ctrl.step(t_ctrl, x, disturbance=kf.disturbance if with_disturbance else None)
         if r is None:
             pass
         elif r.solved:

@@ -32,7 +32,7 @@ def _fly_with_wrench(monkeypatch, tau, **kw):
     tau = np.asarray(tau, dtype=float)
     z = np.zeros(6)
     monkeypatch.setattr(sim.TrackingController, "step",
-                        lambda self, t, x: ControlResult(tau.copy(), tau.copy(), z, z, True, "ok", 0.0))
+                        lambda self, t, x, disturbance=None: ControlResult(tau.copy(), tau.copy(), z, z, True, "ok", 0.0))
     sent, got = [], []
     real_pwm = sim.Allocator.wrench_to_pwm
 

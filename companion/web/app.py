@@ -386,7 +386,11 @@ def create_app(link: WebLink, config: Callable[[], CompanionConfig], *, stream_h
         log.info("web: %s changed %s", req.who, changes)
         return JSONResponse({"detail": req.message, "settings": current(config())})
 
-    async def body_json(request: Request) -> tuple[Any, Response | None]:
+    async def authorised_json(request: Request) -> tuple[Any, Response | None]:
+        """The body of a change request as JSON, or the refusal to send (token, then JSON)."""
+        denied = check_token(request)
+        if denied is not None:
+            return None, denied
         raw = await request.body()
         try:
             return json.loads(raw or b"null"), None
@@ -395,22 +399,16 @@ def create_app(link: WebLink, config: Callable[[], CompanionConfig], *, stream_h
 
     @app.post("/api/settings", summary="Change settings (web.token); at the next engage, not while engaged")
     async def post_settings(request: Request) -> Response:
-        denied = check_token(request)
-        if denied is not None:
-            return denied
-        changes, bad = await body_json(request)
-        if bad is not None:
-            return bad
+        changes, refused = await authorised_json(request)
+        if refused is not None:
+            return refused
         return await asyncio.to_thread(change, request, changes)
 
     @app.post("/api/mission", summary="Choose the mission (web.token): {\"trajectory\": NAME}")
     async def post_mission(request: Request) -> Response:
-        denied = check_token(request)
-        if denied is not None:
-            return denied
-        body, bad = await body_json(request)
-        if bad is not None:
-            return bad
+        body, refused = await authorised_json(request)
+        if refused is not None:
+            return refused
         if not isinstance(body, dict) or set(body) != {"trajectory"}:
             return _error(400, f"the body must be {{\"trajectory\": NAME}}, NAME one of {', '.join(TRAJECTORIES)}")
         return await asyncio.to_thread(change, request, {"mission.trajectory": body["trajectory"]})

@@ -32,7 +32,8 @@ from companion.vehicle.battery import (BatteryJudge, battery_status_volts, load_
                                        sys_status_volts)
 from companion.vehicle.link import Link
 from companion.vehicle.mission_download import MissionWatch
-from companion.vehicle.preflight import (DEPTH_PARAMS, FAILSAFE_PARAMS, GCS_SYSID_NAMES, PARAMS_TO_READ, PreflightError,
+from companion.vehicle.preflight import (DEPTH_PARAMS, FAILSAFE_PARAMS, GCS_SYSID_NAMES, GUARD_PARAMS,
+                                         PARAMS_TO_READ, PreflightError,
                                          PreflightIncomplete, VehicleSetup, check_vehicle,
                                          failsafe_conflict)
 
@@ -346,7 +347,7 @@ class VehicleSession:
     def preflight(self) -> VehicleSetup:
         """Read and check the vehicle's parameters and give back SERVO functions that a crash
         left in passthrough (blocking, outside ACTIVE only). Sets and returns :attr:`setup`."""
-        extra = [f"SERVO{s}_FUNCTION" for s in range(9, 17)]
+        extra = [f"SERVO{s}_FUNCTION" for s in range(9, 17)] + list(GUARD_PARAMS)
         got = self.link.read_params(list(PARAMS_TO_READ), timeout=3.0, any_of=GCS_SYSID_NAMES,
                                     on_message=lambda m: self.handle(m, self.clock()))
         got.update(self.link.read_params(extra, timeout=0.6, retries=1))   # best effort

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 from companion.vehicle.ardusub import MOTOR_FUNCTION_BASE, RCIN_FUNCTION_BASE
 
 __all__ = ["PreflightError", "PreflightIncomplete", "VehicleSetup", "check_vehicle", "PARAMS_TO_READ",
-           "FAILSAFE_PARAMS", "DEPTH_PARAMS", "GCS_SYSID_NAMES", "failsafe_conflict"]
+           "FAILSAFE_PARAMS", "DEPTH_PARAMS", "GUARD_PARAMS", "GCS_SYSID_NAMES", "failsafe_conflict",
+           "reboot_guard_missing"]
 
 GCS_SYSID_NAMES = ("SYSID_MYGCS", "MAV_GCS_SYSID")   #: ArduSub 4.5, 4.7
 
@@ -26,6 +27,9 @@ PARAMS_TO_READ = (
 FAILSAFE_PARAMS = ("FS_GCS_TIMEOUT", "FS_PILOT_INPUT", "FS_PILOT_TIMEOUT")
 #: read best effort: the water's specific gravity ArduSub turns pressure into depth with
 DEPTH_PARAMS = ("BARO_SPEC_GRAV",)
+#: read best effort: ArduSub's scripting switch and the parameter the reboot guard script adds
+#: (companion/vehicle/lua/rov_reboot_guard.lua, docs/reboot.md)
+GUARD_PARAMS = ("SCR_ENABLE", "RGUARD_ENABLE")
 
 _FS_GCS_ACTIONS = {3: "depth hold", 4: "surface"}
 _FS_PILOT_DISARM = 2
@@ -52,6 +56,26 @@ def failsafe_conflict(params: dict[str, float]) -> str:
         return (f"FS_GCS_ENABLE = {gcs} ({_FS_GCS_ACTIONS[gcs]}) will not happen after a tether cut: "
                 f"FS_PILOT_INPUT = 2 disarms first (FS_PILOT_TIMEOUT {t_pilot:g} s <= FS_GCS_TIMEOUT "
                 f"{t_gcs:g} s); set FS_PILOT_INPUT = 1 (warn) or FS_PILOT_TIMEOUT > FS_GCS_TIMEOUT")
+    return ""
+
+
+def reboot_guard_missing(params: dict[str, float]) -> str:
+    """One line when the reboot guard is not running on the vehicle, else "".
+
+    ArduSub stores the passthrough functions, so a reboot while engaged boots with the thrusters
+    on RC channels 9-16; the guard script gives Motor1..8 back at boot (docs/reboot.md). Says
+    nothing when SCR_ENABLE was not read (a board built without scripting, or no answer).
+    """
+    if "SCR_ENABLE" not in params:
+        return ""
+    fix = "copy companion/vehicle/lua/rov_reboot_guard.lua to the autopilot's scripts folder"
+    if int(params["SCR_ENABLE"]) == 0:
+        return (f"SCR_ENABLE = 0: no reboot guard, an ArduSub reboot while engaged leaves the thrusters "
+                f"in passthrough: {fix}, set SCR_ENABLE = 1 and reboot (docs/reboot.md)")
+    if "RGUARD_ENABLE" not in params:
+        return f"SCR_ENABLE = 1 but the reboot guard is not running (no RGUARD_ENABLE): {fix} and reboot"
+    if int(params["RGUARD_ENABLE"]) != 1:
+        return "RGUARD_ENABLE = 0: the reboot guard is turned off: set RGUARD_ENABLE = 1"
     return ""
 
 
@@ -147,4 +171,7 @@ def check_vehicle(params: dict[str, float], *, source_system: int = 255,
     conflict = failsafe_conflict(params)
     if conflict:
         warnings.append(conflict)
+    guard = reboot_guard_missing(params) if output == "passthrough" else ""
+    if guard:
+        warnings.append(guard)
     return VehicleSetup(servo_of_motor, original, tuple(dirs), timeout, gcs, tuple(warnings))

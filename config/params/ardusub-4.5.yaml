@@ -25,6 +25,9 @@ params:
   JS_GAIN_STEPS:    {type: INT8,  default: 4}            # src: Parameters.cpp
   JS_THR_GAIN:      {type: FLOAT, default: 1.0}          # src: joystick.cpp throttleScale = 0.8 gain JS_THR_GAIN
   ACRO_YAW_P:       {type: FLOAT, default: 4.5}          # src: mode_manual.cpp yaw * ACRO_YAW_P / 4.5
+  SCR_ENABLE:       {type: INT8,  default: 0}            # src: AP_Scripting (real 4.7 SITL: 0); read at boot
+  RGUARD_ENABLE:    {type: FLOAT, default: 1}            # added by the reboot guard script (docs/reboot.md);
+                                                         # rov-sitl has it installed: it acts with SCR_ENABLE = 1
   MOT_PWM_MIN:      {type: INT16, default: 1100}         # [8]
   MOT_PWM_MAX:      {type: INT16, default: 1900}         # [8]
   MOT_{n}_DIRECTION: {n: [1, 8], type: INT8, default: 1} # [1] per-vehicle calibration, 1 / -1

@@ -64,7 +64,7 @@ from companion.thrust.mixer import mix_vectored_6dof, normalise_rc
 from companion.vehicle.ardusub import (FUNC_DISABLED, FUNC_MOTOR1, FUNC_RCIN1, FUNC_RCPASSTHRU,
                                        GUIDED_MODES, MODE_NAMES, MODES, N_MOTORS, POSITION_MODES,
                                        PWM_NEUTRAL)
-from sitl.emulator.params import ParamStore
+from sitl.emulator.params import ParamStore, reboot_guard
 
 __all__ = [
     "MODES", "MODE_NAMES", "GUIDED_MODES", "N_RC", "N_SERVO", "UINT16_MAX",
@@ -359,8 +359,12 @@ class ArduSub:
 
     # -- boot ----------------------------------------------------------------------------------
     def boot(self) -> None:
-        """What ArduSub reads at boot: system id and the pilot gain (``init_joystick``)."""
+        """What ArduSub reads at boot: system id and the pilot gain (``init_joystick``); and the
+        reboot guard script, if scripting is on (:func:`sitl.emulator.params.reboot_guard`)."""
         p = self.params
+        restored = reboot_guard(p)
+        if restored:
+            self._text(SEV_WARNING, f"RGUARD: Motor on SERVO {''.join(map(str, restored))} at boot")
         self.sysid = int(p.get("SYSID_THISMAV"))
         self.gain = joystick_gain(p.get("JS_GAIN_DEFAULT"), p.get("JS_GAIN_MIN"),
                                   p.get("JS_GAIN_MAX"), int(p.get("JS_GAIN_STEPS")))

@@ -23,9 +23,11 @@ from pathlib import Path
 from typing import Iterable, Mapping
 
 from companion.config import ConfigError, Section, read_yaml, resolve
+from companion.vehicle.ardusub import (MOTOR_FUNCTION_BASE, N_MOTORS, is_passthrough, motor_function,
+                                       passthrough_motor)
 
 __all__ = ["ParamSpec", "ParamProfile", "ParamStore", "load_profile", "read_params_file",
-           "PROFILES", "MAV_PARAM_TYPE"]
+           "PROFILES", "MAV_PARAM_TYPE", "reboot_guard"]
 
 log = logging.getLogger(__name__)
 
@@ -312,3 +314,30 @@ class ParamStore:
 def profile_path(version: str) -> Path:
     """Path of the YAML behind a profile version."""
     return resolve(PROFILES[version])
+
+
+def reboot_guard(store: "ParamStore") -> list[int]:
+    """What companion/vehicle/lua/rov_reboot_guard.lua does at boot, on the store: with
+    SCR_ENABLE = 1, RGUARD_ENABLE = 1 and FRAME_CONFIG = 2, every SERVO1..8 left at RCIN(8 + m)
+    gets Motor m back, if all eight are Motor1..8 or RCIN9..16 and no motor is on two outputs once
+    mapped back; otherwise nothing changes. Returns the outputs restored. (Its other rule, acting
+    after 5 s disarmed in passthrough, is not modelled: real ArduSub is the truth, docs/reboot.md.)"""
+    if int(store.get("SCR_ENABLE")) != 1 or int(store.get("RGUARD_ENABLE")) != 1 \
+            or int(store.get("FRAME_CONFIG")) != 2:
+        return []
+    todo: dict[int, int] = {}
+    motors: set[int] = set()
+    for s in range(1, N_MOTORS + 1):
+        fn = int(store.get(f"SERVO{s}_FUNCTION"))
+        if MOTOR_FUNCTION_BASE < fn <= MOTOR_FUNCTION_BASE + N_MOTORS:
+            motor = fn - MOTOR_FUNCTION_BASE
+        elif is_passthrough(fn):
+            motor = todo[s] = passthrough_motor(fn)
+        else:
+            return []
+        if motor in motors:
+            return []
+        motors.add(motor)
+    for s, motor in todo.items():
+        store.set(f"SERVO{s}_FUNCTION", motor_function(motor))
+    return sorted(todo)

@@ -88,3 +88,29 @@ def test_a_depth_hold_or_surface_failsafe_that_a_disarm_would_preempt_is_one_war
 ])
 def test_failsafes_that_agree_give_no_warning(over):
     assert check_vehicle(heavy(**over)).warnings == ()
+
+
+@pytest.mark.parametrize("over,says", [
+    (dict(SCR_ENABLE=0), "SCR_ENABLE = 0: no reboot guard"),
+    (dict(SCR_ENABLE=0, RGUARD_ENABLE=1), "SCR_ENABLE = 0: no reboot guard"),   # installed, scripting off
+    (dict(SCR_ENABLE=1), "the reboot guard is not running (no RGUARD_ENABLE)"),  # the script is missing
+    (dict(SCR_ENABLE=1, RGUARD_ENABLE=0), "set RGUARD_ENABLE = 1"),
+])
+def test_a_vehicle_without_the_reboot_guard_is_one_warning_not_a_refusal(over, says):
+    """Issue 23.6: ArduSub stores the passthrough functions, so without the guard script a reboot
+    while engaged boots with the thrusters on RC 9-16 (docs/reboot.md). A warning: boards
+    without scripting (1 MB flash) must still fly, and the companion restores once it is back."""
+    (w,) = check_vehicle(heavy(**over)).warnings
+    assert says in w and "\n" not in w
+    assert w.startswith("SCR_ENABLE = 0") == (over["SCR_ENABLE"] == 0)
+    if over["SCR_ENABLE"] == 0 or "RGUARD_ENABLE" not in over:
+        assert "rov_reboot_guard.lua" in w
+
+
+@pytest.mark.parametrize("over,output", [
+    (dict(SCR_ENABLE=1, RGUARD_ENABLE=1), "passthrough"),   # the guard runs
+    (dict(), "passthrough"),                                # SCR_ENABLE not read: no scripting, or lost
+    (dict(SCR_ENABLE=0), "mixer"),                          # the mixer never touches SERVOn_FUNCTION
+])
+def test_no_reboot_guard_warning_where_it_is_running_or_not_needed(over, output):
+    assert check_vehicle(heavy(**over), output=output).warnings == ()

@@ -15,6 +15,13 @@ link:
                                 # companion releases ("link latency") and refuses to engage: commands land late.
                                 # rov-bench latency: stable with the filter and compensation up to 150 ms each
                                 # way (a 350 ms round trip as measured: + one 50 ms tick), not at 200 ms
+  max_delay: 0.175              # s one way, as seen within a few ticks from the vehicle's own stamps (sample
+                                # arrival - time_boot_ms) and SERVO_OUTPUT_RAW (when our PWM reached the outputs):
+                                # above it the companion releases ("link latency") rather than fly on. Below it the
+                                # filter and the L1 follow the measured delay at once. docs/link-delay.md: the loop
+                                # loses stability at 190 ms each way in surge with a 40 % lighter truth
+                                # (rov-bench l1-delay), and rov-bench latency flies 150 ms, not 200 ms
+  delay_window: 0.25            # s of sample arrivals whose median is the sample way (robust to jitter and loss)
   topside: required             # required: engage only while the topside GCS (another component of system 255,
                                 # e.g. QGroundControl 255/190) is heard; a topside lost for FS_GCS_TIMEOUT releases and
                                 # the companion goes quiet so that ArduSub's GCS failsafe acts [4.4].

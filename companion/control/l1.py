@@ -124,6 +124,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.config import Section
+from companion.estimation.linkdelay import round_trip
 from companion.model import NU, Vehicle, dynamics, mass_matrix
 from companion.codegen import FastCall
 
@@ -149,10 +150,10 @@ class L1Config:
 def compensation_delay(rtt_s: float | None, period: float) -> float:
     """The delay (s) from a change of the disturbance to its compensation acting, as the
     companion measures its link: the sample's way to the companion and the command's way back
-    (the TIMESYNC round trip ``rtt_s``) plus one control period (the tick that reads the sample
-    and the hold of its command). A missing or non-finite round trip counts as 0."""
-    rtt = float(rtt_s) if rtt_s is not None and math.isfinite(float(rtt_s)) else 0.0
-    return max(rtt, 0.0) + max(float(period), 0.0)
+    (the measured round trip ``rtt_s``) plus one control period (the tick that reads the sample
+    and the hold of its command). The round trip as :func:`~companion.estimation.linkdelay.round_trip`
+    sanitises it (missing, non-finite or negative: 0)."""
+    return round_trip(rtt_s) + max(float(period), 0.0)
 
 
 def delay_bandwidth(omega_co, delay_s: float, delay_phase: float) -> np.ndarray:

@@ -63,8 +63,9 @@ Delay compensation. The telemetry latency is already accounted for by the sample
 measured at ``t`` (the vehicle clock mapped by TIMESYNC and the arrivals) is fused at ``t`` and
 the estimate is propagated from there to ``now`` with the applied wrenches, so
 ``state(now)`` is the vehicle *now*. A command computed at ``now`` acts from ``now + d`` with
-``d = command_delay(rtt)`` (half the TIMESYNC round trip plus the compute time); the NMPC should
-start from there: ``state(now + delay_estimate(rtt, period))``.
+``d = command_delay(rtt)`` (half the round trip plus the compute time; the service measures the
+round trip from the vehicle's stamps and output reports, :mod:`companion.estimation.linkdelay`);
+the NMPC should start from there: ``state(now + delay_estimate(rtt, period))``.
 
 Pure: no I/O, no clock of its own; every time is passed in (companion clock, seconds).
 """
@@ -82,6 +83,7 @@ import casadi as ca
 import numpy as np
 from scipy.stats import chi2
 
+from companion.estimation.linkdelay import round_trip
 from companion.model import NU, NX, Rzyx, Vehicle, dynamics
 from companion.codegen import FastCall, compiled
 
@@ -99,12 +101,11 @@ _ATT = [3, 4, 5, 9, 10, 11]       # ATTITUDE rows of the state: phi theta psi p 
 # ---------------------------------------------------------------------------------------------
 def command_delay(rtt_s: float | None, compute_s: float = 0.0) -> float:
     """Seconds from the start of a tick until its command acts on the vehicle: the one-way
-    command latency, taken as half the TIMESYNC round trip (a symmetric link), plus the time
-    spent computing before the command leaves. A missing or non-finite ``rtt_s`` counts as 0;
-    the result is never negative."""
-    rtt = float(rtt_s) if rtt_s is not None and math.isfinite(float(rtt_s)) else 0.0
+    command latency, taken as half the round trip (a symmetric link), plus the time
+    spent computing before the command leaves. ``rtt_s`` as :func:`~companion.estimation.linkdelay.round_trip`
+    sanitises it (missing, non-finite or negative: 0); the result is never negative."""
     c = float(compute_s) if math.isfinite(float(compute_s)) else 0.0
-    return max(rtt, 0.0) / 2.0 + max(c, 0.0)
+    return round_trip(rtt_s) / 2.0 + max(c, 0.0)
 
 
 def delay_estimate(rtt_s: float | None, period: float, *, compute_s: float = 0.0,

@@ -159,7 +159,8 @@ class EngageGates:
         log.warning("output check: %s: %s%s", f.cause, f.why, f" (source: {f.who})" if f.who else "")
         return f.cause
 
-    def _fault(self, now: float, mode: Mode, slow: bool, rtt: float | None) -> tuple[Cause | None, str]:
+    def _fault(self, now: float, mode: Mode, slow: bool, rtt: float | None,
+               late: str = "") -> tuple[Cause | None, str]:
         """The fault that releases an engaged companion, with its detail (None: no fault)."""
         if self.stalled:
             return Cause.STALLED, self.stalled
@@ -177,6 +178,9 @@ class EngageGates:
             return Cause.POSITION_DISAGREES, ""
         if self.session.topside.lost:
             return Cause.TOPSIDE_LOST, ""
+        if late:        # the delay seen from the vehicle's stamps (companion.estimation.linkdelay)
+            log.warning("link delay: %s: the loop would not stay stable", late)
+            return Cause.LINK_LATENCY, late
         if slow:
             if self._latency_said != rtt:
                 self._latency_said = rtt
@@ -236,7 +240,10 @@ class EngageGates:
         if mode is Mode.STANDBY and limits_ok and slow:
             limits_ok, why = False, (f"link round trip {rtt * 1e3:.0f} ms > link.max_rtt "
                                      f"{self.cfg.max_rtt * 1e3:.0f} ms")
-        fault, detail = self._fault(now, mode, slow, rtt)
+        late = flight.delay_fault()
+        if mode is Mode.STANDBY and limits_ok and late:
+            limits_ok, why = False, f"link delay: {late}"
+        fault, detail = self._fault(now, mode, slow, rtt, late)
         waiting = next((why_ for ok, why_ in (
             (built, "the controller is still being built"),
             (fresh, "fresh telemetry at the requested rates"),

@@ -25,6 +25,8 @@ import numpy as np
 from companion.control.controller import ControlResult, TrackingController
 from companion.control.l1 import compensation_delay
 from companion.estimation.kalman import command_delay, delay_estimate
+from companion.estimation.linkdelay import LinkDelay
+from companion.estimation.vclock import unwrap_us
 from companion.mission.autopilot import MissionProgress
 from companion.mission.check import plan_mission
 from companion.model import Vehicle
@@ -108,6 +110,9 @@ class Flight:
         self._item_said = ""
         self._applied: np.ndarray | None = None   # the wrench delivered this tick (None: not ours)
         self._takeover_sent = 0
+        # the round trip within a few ticks, from the vehicle's stamps and output reports
+        self.link_delay = LinkDelay(window=cfg.delay_window, period=cfg.period)
+        self._delay_epoch = (0, 0)
 
     def adopt(self, output: PassthroughOutput | MixerOutput, allocator: Allocator) -> None:
         """Preflight passed: the output to fly through and the allocation of this vehicle."""
@@ -115,10 +120,50 @@ class Flight:
         self.allocator = allocator
         self.health = ThrusterHealth(allocator.B, self.cfg.period, declared=self.thrusters.failed)
 
+    # -- the link's delay ----------------------------------------------------------------------
+    def follow_delay(self, now: float) -> float | None:
+        """The stamped telemetry that arrived since the last tick into the delay estimate
+        (:mod:`companion.estimation.linkdelay`); returns the round trip it gives (None: none)."""
+        session, delay = self.session, self.link_delay
+        epoch = (session.reconnects, session.gates.reboots)
+        if epoch != self._delay_epoch:        # a new link or a rebooted vehicle: a new history
+            self._delay_epoch = epoch
+            delay.reset()
+        stamped = session.link.stamped
+        ref = session.gates.att.last_boot_ms / 1e3
+        while stamped:
+            arrived, msg = stamped.popleft()
+            if msg.get_type() == "SERVO_OUTPUT_RAW":
+                delay.on_output(unwrap_us(int(msg.time_usec), ref),
+                                [int(getattr(msg, f"servo{i}_raw", 0) or 0) for i in range(1, 17)])
+            else:
+                ref = max(ref, msg.time_boot_ms / 1e3)
+                delay.on_sample(arrived, msg.time_boot_ms / 1e3)
+        return delay.update(now, session.gates.clock.offset(now))
+
+    @property
+    def round_trip(self) -> float | None:
+        """The round trip the delays are built on: the estimate from the vehicle's stamps, else
+        the TIMESYNC median (None: neither yet)."""
+        rtt = self.link_delay.round_trip_s
+        return self.session.link.rtt_median_s if rtt is None else rtt
+
+    def delay_fault(self) -> str:
+        """Why the link is too slow to fly on (half the estimated round trip above
+        ``link.max_delay``), in one line; "" when it is not."""
+        rtt = self.link_delay.round_trip_s
+        if rtt is None or rtt / 2.0 <= self.cfg.max_delay:
+            return ""
+        how = ("the vehicle's stamps and output reports" if self.link_delay.command_way_known
+               else "the vehicle's stamps on its clock")
+        return (f"{rtt * 500:.0f} ms each way (round trip {rtt * 1e3:.0f} ms from {how}) > "
+                f"link.max_delay {self.cfg.max_delay * 1e3:.0f} ms")
+
     # -- the state the tick works on ----------------------------------------------------------
     def state(self, now: float) -> np.ndarray:
         """The 12-state the tick works on: the gated samples, or the Kalman filter's estimate,
         predicted ``lookahead`` s ahead with the applied wrenches when compensating the delay."""
+        self.follow_delay(now)
         session = self.session
         kalman = session.kalman
         self.lookahead = 0.0
@@ -128,7 +173,7 @@ class Flight:
             return session.gates.state()
         kalman.active = session.gates.active
         if self.cfg.compensate_delay:
-            self.lookahead = delay_estimate(session.link.rtt_median_s, self.cfg.period)
+            self.lookahead = delay_estimate(self.round_trip, self.cfg.period)
         return kalman.state(now + self.lookahead)
 
     def feed_wrench(self, now: float, mode: Mode) -> None:
@@ -143,7 +188,7 @@ class Flight:
             tau = np.zeros(6)
         else:
             tau = None
-        kalman.on_wrench(now, tau, delay=command_delay(self.session.link.rtt_median_s))
+        kalman.on_wrench(now, tau, delay=command_delay(self.round_trip))
         self._applied = None
 
     def record_command(self, now: float) -> None:
@@ -153,6 +198,11 @@ class Flight:
             return
         self._takeover_sent = link.overrides_sent
         self.session.takeover.commanded(now, link.last_override)
+        setup = self.session.setup
+        if isinstance(self.output, PassthroughOutput) and setup is not None:   # servo n shows RCIN(8 + m)
+            sent = link.last_override
+            self.link_delay.commanded(now, {s: sent[8 + m] for m, s in setup.servo_of_motor.items()
+                                            if 8 + m in sent})
 
     # -- engage -----------------------------------------------------------------------------
     def engage(self, now: float, x: np.ndarray) -> None:
@@ -304,8 +354,7 @@ class Flight:
             kalman = self.session.kalman
             d_hat = kalman.disturbance if kalman is not None and kalman.ready else None
             if d_hat is not None:   # the L1 on the filter's estimate, its bandwidth by the delay
-                self.controller.set_delay(compensation_delay(self.session.link.rtt_median_s,
-                                                             self.cfg.period))
+                self.controller.set_delay(compensation_delay(self.round_trip, self.cfg.period))
             result = self.controller.step(t + self.lookahead, x, disturbance=d_hat)
         except Exception as exc:  # any controller exception is a solver failure: fail safe
             self.counters.solver_failures += 1

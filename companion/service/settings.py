@@ -65,6 +65,9 @@ class CompanionConfig:
     stall_after: float = 0.25            # s between two ticks while ACTIVE = the companion stalled
     output_latency: float = 0.25         # s: command -> vehicle -> report, for the output check
     max_rtt: float = 0.4                 # s: link round trip (TIMESYNC) above which the companion releases
+    max_delay: float = 0.175             # s one way (half the round trip from the vehicle's stamps and
+                                         # output reports, companion.estimation.linkdelay) above which it releases
+    delay_window: float = 0.25           # s of sample arrivals whose median is the sample way
     state_filter: str = "kalman"         # estimator.filter: none (the gated samples) | kalman (companion.estimation.kalman)
     compensate_delay: bool = True        # estimator.compensate_delay: predict over the telemetry -> actuation delay
     velocity_check: bool = False         # estimator.velocity_check: displacement against the velocity's integral
@@ -155,6 +158,8 @@ _FIELDS: dict[str, tuple[str, str, object]] = {
     "signing_key": ("link", "signing_key", _signing_key),
     "topside": ("link", "topside", lambda s, k: s.choice(k, TOPSIDE_MODES, "required")),
     "max_rtt": ("link", "max_rtt", lambda s, k: s.number(k, 0.01, 5.0, 0.4)),
+    "max_delay": ("link", "max_delay", lambda s, k: s.number(k, 0.005, 2.5, 0.175)),
+    "delay_window": ("link", "delay_window", lambda s, k: s.number(k, 0.05, 2.0, 0.25)),
     "attitude_hz": ("telemetry", "attitude_hz", lambda s, k: s.number(k, 1.0, 100.0, 50.0)),
     "position_hz": ("telemetry", "position_hz", lambda s, k: s.number(k, 1.0, 100.0, 50.0)),
     "servo_hz": ("telemetry", "servo_hz", lambda s, k: s.number(k, 0.0, 50.0, 10.0)),
@@ -256,7 +261,7 @@ def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **ove
         sections[name] = root.section(name, {})
     allowed = {"link": ["connect", "source_system", "source_component", "target_system",
                         "target_component", "signing_key", "heartbeat_timeout", "reconnect_period",
-                        "topside", "max_rtt"],
+                        "topside", "max_rtt", "max_delay", "delay_window"],
                "telemetry": ["attitude_hz", "position_hz", "servo_hz", "stale_after", "output_latency"],
                "loop": ["rate_hz", "stall_after"],
                "output": ["mode", "neutral_ticks", "param_timeout", "release_mode", "max_override_time"],

@@ -41,8 +41,10 @@ round trip is what the link took, to a few ms, not rounded up to the 50 ms tick 
 this: 100/150/250/300 ms at 35/70/105/143 ms each way, from the emulator both in lockstep and
 through the fault proxy in real time). The lockstep harness (sitl.harness.lockstep) does the
 same on simulated time: it advances one physics step at a time and calls :meth:`Link.receive`
-after each. Only TIMESYNC uses the stamp; the other messages are timed by the poll that hands
-them on (the service acts on them at the tick).
+after each. TIMESYNC uses the stamp, and ATTITUDE, LOCAL_POSITION_NED and SERVO_OUTPUT_RAW are
+kept with it in :attr:`Link.stamped` (the link's delay from the vehicle's own stamps,
+companion.estimation.linkdelay); the other messages are timed by the poll that hands them on
+(the service acts on them at the tick).
 """
 
 from __future__ import annotations
@@ -107,6 +109,9 @@ TIMESYNC_PERIOD_S = 1.0
 TIMESYNC_MAX_AGE_S = 10.0         #: a ts1 older than this is forgotten (an answer to it is refused)
 TIMESYNC_MEDIAN_OF = 9
 TIMESYNC_KEEP = 64
+#: messages whose vehicle stamp is kept with their arrival stamp in :attr:`Link.stamped`
+STAMPED_TYPES = frozenset({"ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW"})
+STAMPED_KEEP = 1024               #: ~5 s of the shipped 50 + 50 + 10 Hz
 GCS_PEERS_KEEP = 32               #: GCS peers remembered (the oldest forgotten first)
 STATUSTEXT_CHUNKS = 4             #: a STATUSTEXT longer than 50 characters: at most this many chunks
 
@@ -237,6 +242,9 @@ class Link:
         self._rx_stamps: deque[tuple[int, float]] = deque()
         self._rx_failed: BaseException | None = None   # a read between ticks failed: close at poll
         self._arrived = -math.inf         # the arrival stamp of the frame being handled
+        #: (arrival stamp, message) of the vehicle's time-stamped telemetry (STAMPED_TYPES), oldest
+        #: first, for whoever judges the link's delay (companion.estimation.linkdelay); drained there
+        self.stamped: deque[tuple[float, Any]] = deque(maxlen=STAMPED_KEEP)
         self._owner = threading.get_ident()   # the thread whose sleep_reading reads this link
         self._frame_bytes = 30.0          # running mean frame length, for backlog_frames
         self._peer_parser: Any = None     # decodes foreign GCS heartbeats (no signing state)
@@ -327,6 +335,7 @@ class Link:
         self._ts_pending.clear()
         self.rtt_s = None
         self._rtts.clear()
+        self.stamped.clear()
 
     @property
     def refused(self) -> tuple[int, int]:
@@ -610,6 +619,8 @@ class Link:
             self._on_param_value(msg, now)
         elif mtype == "TIMESYNC":
             self._on_timesync(msg, self._arrived)
+        elif mtype in STAMPED_TYPES and msg.get_srcComponent() == self.target_component:
+            self.stamped.append((self._arrived, msg))
         out.append(msg)
 
     # -- parameters and time, as received ----------------------------------------------------

@@ -76,6 +76,7 @@ class Pilot:
         self.servo: list[tuple[float, tuple[int, ...]]] = []
         self.pos: list[tuple[float, float, float, float]] = []
         self.yaw: float | None = None
+        self.boot_ms: tuple[float, int] | None = None          # (arrival, time_boot_ms) of the last ATTITUDE
         self.params: dict[str, float] = {}
         self.param_events: list[tuple[float, str, float, bool | None, int | None]] = []
         self.texts: list[tuple[float, str]] = []
@@ -88,9 +89,31 @@ class Pilot:
         self._thread.start()
         if not self.wait(lambda: self.hb, timeout):
             raise ScenarioError(f"no HEARTBEAT from ArduSub on {url} within {timeout:g} s")
-        # HEARTBEAT at 10 Hz (the mode at a restore to 0.1 s), SERVO_OUTPUT_RAW, LOCAL_POSITION_NED, ATTITUDE
+        self.request_streams()
+
+    def request_streams(self) -> None:
+        """HEARTBEAT at 10 Hz (the mode at a restore to 0.1 s), SERVO_OUTPUT_RAW, LOCAL_POSITION_NED,
+        ATTITUDE (again after a reboot: ArduSub forgets them)."""
         for msg_id, hz in ((0, 10.0), (36, 20.0), (32, 10.0), (30, 10.0)):
             self.command(511, msg_id, 1e6 / hz)
+
+    def reboot(self, timeout: float = 30.0) -> float:
+        """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, forced (ArduPilot's 20190226 in param 6) so that it
+        acts while armed as a watchdog reset would; waits for ATTITUDE of the new boot (the boot
+        moment, its arrival less time_boot_ms, moved on), asking for the streams again each
+        second. Returns that moment on this side's monotonic clock."""
+        def booted_at() -> float:
+            return -math.inf if self.boot_ms is None else self.boot_ms[0] - self.boot_ms[1] / 1000.0
+        if not self.wait(lambda: self.boot_ms is not None, 3.0):
+            raise ScenarioError("no ATTITUDE (time_boot_ms) from ArduSub before the reboot")
+        before = booted_at()
+        self.command(246, 1, 0, 0, 0, 0, 20190226)
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.wait(lambda: booted_at() > before + 0.5, 1.0):   # later than arrival jitter
+                return booted_at()
+            self.request_streams()
+        raise ScenarioError(f"ArduSub did not come back within {timeout:g} s of a reboot")
 
     # -- sending (one writer at a time) --
     def _send(self, fn: Callable[..., Any], *a: Any) -> None:
@@ -148,6 +171,7 @@ class Pilot:
                 self.pos.append((t, m.x, m.y, m.z))
             elif typ == "ATTITUDE":
                 self.yaw = m.yaw
+                self.boot_ms = (t, int(m.time_boot_ms))
             elif typ == "PARAM_VALUE":
                 name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
                 name = name.rstrip("\x00")

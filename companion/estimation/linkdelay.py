@@ -20,7 +20,9 @@ Two streams the vehicle sends anyway say the same much sooner:
 Their sum ``d + u = down + up`` is the round trip with the clock offset gone exactly: no
 assumption that the link is symmetric and no TIMESYNC needed. Each is a median (a robust
 statistic: jitter, a burst of loss or a late report move it little): ``D`` over the samples
-that arrived in the last ``window`` seconds (about 25 at the shipped 50 + 50 Hz), ``U`` over the
+that arrived in the last ``window`` seconds (about 25 at the shipped 50 + 50 Hz; at least the
+last ``min_samples``, so a burst of loss keeps them, instead of the window's tail, which holds
+the most delayed samples), ``U`` over the
 last ``reports`` command-way estimates no older than ``hold`` seconds. The command way is
 measured later than the sample way (the report must come back), so while it catches up the
 command way is taken to have grown as much as the sample way has since ``U`` was measured
@@ -71,14 +73,17 @@ class _Way:
 class LinkDelay:
     """The round trip from the vehicle's stamps and output reports (see the module docstring).
 
-    ``window``: s of sample arrivals whose median is the sample way; ``reports``: command-way
+    ``window``: s of sample arrivals whose median is the sample way, but never fewer than the
+    last ``min_samples`` (a burst of loss leaves the last ones, not the late tail of the window,
+    which holds the most delayed); ``reports``: command-way
     estimates whose median is the command way; ``hold``: s an estimate (or the last window) stays
     usable without a newer one; ``period``: the control period (commands one tick apart are
     neighbours); ``tolerance``: us within which a reported output shows a commanded value.
     """
 
     def __init__(self, *, window: float = 0.25, reports: int = 5, hold: float = 1.0,
-                 period: float = 0.05, tolerance: int = 3, history: float = 3.0) -> None:
+                 period: float = 0.05, tolerance: int = 3, history: float = 3.0,
+                 min_samples: int = 8) -> None:
         for name, v in (("window", window), ("hold", hold), ("period", period), ("history", history)):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
@@ -86,6 +91,7 @@ class LinkDelay:
             raise ValueError(f"reports must be >= 1, got {reports}")
         self.window, self.reports, self.hold = float(window), int(reports), float(hold)
         self.period, self.tolerance, self.history = float(period), int(tolerance), float(history)
+        self.min_samples = max(int(min_samples), 1)
         self.reset()
 
     def reset(self) -> None:
@@ -94,7 +100,6 @@ class LinkDelay:
         self._commands: deque[tuple[float, dict[int, int]]] = deque()   # (sent, servo -> us)
         self._ways: deque[_Way] = deque(maxlen=self.reports)
         self._d: float | None = None            # the sample way's median, as last computed
-        self._d_at = -math.inf
         self.round_trip_s: float | None = None  # the estimate at the last :meth:`update`
         self.command_way_known = False          # it used the command way (else the vehicle clock)
 
@@ -139,12 +144,12 @@ class LinkDelay:
     def update(self, now: float, offset: float | None) -> float | None:
         """The round trip at ``now`` (s; None: nothing recent to tell it), with ``offset`` the
         vehicle clock's (:meth:`VehicleClock.offset`) for the fallback without command way."""
-        while self._samples and self._samples[0][0] < now - self.window:
-            self._samples.popleft()
-        if self._samples:
-            self._d = statistics.median(d for _, d in self._samples)
-            self._d_at = now
-        elif now - self._d_at > self.hold:
+        samples = self._samples
+        while len(samples) > self.min_samples and samples[0][0] < now - self.window:
+            samples.popleft()
+        if samples and now - samples[-1][0] <= self.hold:
+            self._d = statistics.median(d for _, d in samples)
+        else:
             self._d = None
         ways = [w for w in self._ways if now - w.at <= self.hold]
         self.command_way_known = bool(ways) and self._d is not None

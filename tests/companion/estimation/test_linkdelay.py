@@ -1,0 +1,159 @@
+"""The link's round trip from the vehicle's stamps and output reports (issue 23, item 7).
+
+A simulated link: the vehicle's clock runs ``OFFSET`` s behind the companion's, samples leave
+the vehicle at 100 Hz and arrive ``down(t)`` later, the companion commands every 50 ms with
+values no neighbour repeats, a command lands ``up(t)`` later and the vehicle reports its outputs
+at 10 Hz. Everything is pure: no sockets, no sleeps.
+"""
+
+import math
+import random
+
+import pytest
+
+from companion.estimation.linkdelay import LinkDelay, round_trip
+
+OFFSET = 1234.5          # companion time - vehicle time (s)
+PERIOD = 0.05
+
+
+def fly(delay: LinkDelay, seconds: float, down, up, *, t0: float = 0.0, lost=lambda t: False,
+        offset: float | None = OFFSET):
+    """Run the link from ``t0`` for ``seconds``; returns [(t, round trip)] per tick."""
+    events = []                       # (companion time, kind, payload)
+    k0 = int(round(t0 * 100))
+    for k in range(k0, k0 + int(round(seconds * 100))):     # samples at 100 Hz (vehicle time)
+        tv = k / 100.0
+        if not lost(tv):
+            events.append((tv + down(tv), "sample", tv - OFFSET))
+    sent = []                         # (companion time, value)
+    for j in range(int(round(t0 / PERIOD)), int(round((t0 + seconds) / PERIOD))):
+        tc = j * PERIOD
+        value = 1500 + (j * 37) % 300          # never the same twice in a row
+        sent.append((tc, value))
+        events.append((tc, "command", value))
+    for k in range(int(round(t0 * 10)), int(round((t0 + seconds) * 10))):   # reports at 10 Hz
+        tv = k / 10.0
+        landed = [v for tc, v in sent if tc + up(tc) <= tv]
+        if landed and not lost(tv):
+            events.append((tv + down(tv), "report", (tv - OFFSET, landed[-1])))
+    events.sort(key=lambda e: e[0])
+    out, i = [], 0
+    for j in range(int(round(t0 / PERIOD)), int(round((t0 + seconds) / PERIOD))):
+        tick = j * PERIOD
+        while i < len(events) and events[i][0] <= tick + 1e-12:
+            t, kind, p = events[i]
+            if kind == "sample":
+                delay.on_sample(t, p)
+            elif kind == "command":
+                delay.commanded(t, {s: p + s for s in range(1, 9)})
+            else:
+                delay.on_output(p[0], [p[1] + s for s in range(1, 9)])
+            i += 1
+        out.append((tick, delay.update(tick, offset)))
+    return out
+
+
+def const(v):
+    return lambda t: v
+
+
+def test_the_round_trip_is_the_two_ways_with_the_clock_offset_gone():
+    delay = LinkDelay()
+    out = fly(delay, 4.0, const(0.04), const(0.03))
+    assert delay.command_way_known
+    assert out[-1][1] == pytest.approx(0.07, abs=0.03)
+    # the clock offset the caller believes does not enter it
+    delay2 = LinkDelay()
+    assert fly(delay2, 4.0, const(0.04), const(0.03), offset=OFFSET + 0.2)[-1][1] == \
+        pytest.approx(out[-1][1], abs=1e-9)
+
+
+def test_a_step_of_the_delay_is_seen_within_five_ticks():
+    """150 ms more each way from t = 3 s: the estimate reaches the new round trip within 5
+    ticks of the first late sample's arrival (the TIMESYNC median takes 5 s)."""
+    step = lambda t: 0.03 + (0.15 if t >= 3.0 else 0.0)    # noqa: E731
+    delay = LinkDelay()
+    out = fly(delay, 6.0, step, step)
+    first_late = 3.0 + 0.18
+    seen = next(t for t, rtt in out if t > 3.0 and rtt is not None and rtt >= 0.30)
+    assert seen - first_late <= 5 * PERIOD + 1e-9, seen
+    assert out[-1][1] == pytest.approx(0.36, abs=0.03)
+
+
+def test_a_delay_growing_within_a_second_is_seen_crossing_the_bound_within_a_quarter_second():
+    """50 -> 300 ms each way within a second from t = 3 s: the estimate crosses 2 x 175 ms
+    (link.max_delay) at most 0.3 s after the link does (t = 3.5 s), and never runs ahead of it."""
+    grow = lambda t: 0.05 + 0.25 * min(max(t - 3.0, 0.0), 1.0)     # noqa: E731
+    delay = LinkDelay()
+    out = fly(delay, 6.0, grow, grow)
+    crossed = next(t for t, rtt in out if rtt is not None and rtt > 0.35)
+    assert 3.5 < crossed <= 3.8, crossed
+    assert all(rtt <= 2 * grow(t) + 0.025 for t, rtt in out if rtt is not None)
+    assert out[-1][1] == pytest.approx(0.6, abs=0.03)
+
+
+def test_only_the_command_way_growing_is_seen_from_the_output_reports():
+    """A relay that delays only the commands: the samples' stamps cannot show it."""
+    up = lambda t: 0.03 + (0.2 if t >= 3.0 else 0.0)      # noqa: E731
+    delay = LinkDelay()
+    out = fly(delay, 6.0, const(0.03), up)
+    assert out[-1][1] == pytest.approx(0.26, abs=0.03)
+
+
+def test_jitter_and_bursts_of_loss_move_the_median_little():
+    """30 ms + U(0, 100 ms) each way (frames not kept in order) and 0.5 s of nothing every 3 s:
+    the estimate stays within 100 ms of the mean round trip (0.16 s), far from 2 x 175 ms."""
+    rng = random.Random(7)
+    jit = {}
+
+    def way(t):
+        return 0.03 + jit.setdefault(round(t, 4), rng.uniform(0.0, 0.1))
+
+    lost = lambda t: (t % 3.0) >= 2.5      # noqa: E731
+    delay = LinkDelay()
+    out = fly(delay, 12.0, way, way, lost=lost)
+    vals = [rtt for t, rtt in out if t > 1.0 and rtt is not None]
+    assert 0.06 < min(vals) and max(vals) < 0.26, (min(vals), max(vals))
+
+
+def test_without_output_reports_it_is_twice_the_samples_age_on_the_vehicle_clock():
+    delay = LinkDelay()
+    for k in range(100):
+        t = k * 0.01
+        delay.on_sample(t + 0.08, t - OFFSET)
+    assert delay.update(1.08, OFFSET) == pytest.approx(0.16)
+    assert not delay.command_way_known
+    assert delay.update(1.08, None) is None          # no clock either: nothing to tell it
+
+
+def test_an_output_report_that_identifies_no_single_command_is_skipped():
+    delay = LinkDelay()
+    delay.on_sample(1.0, 0.95 - OFFSET)
+    delay.update(1.0, OFFSET)
+    for j in range(4):                       # the same values four ticks in a row
+        delay.commanded(1.0 + j * PERIOD, {1: 1600, 2: 1400})
+    delay.commanded(1.2, {1: 1610, 2: 1400})
+    assert not delay.on_output(1.15 - OFFSET, [1600, 1400])     # which of the four?
+    assert not delay.on_output(1.25 - OFFSET, [1700, 1400])     # never sent
+    assert not delay.on_output(1.25 - OFFSET, [1610, 1400])     # the newest: no successor yet
+    delay.commanded(1.25, {1: 1620, 2: 1400})
+    assert delay.on_output(1.3 - OFFSET, [1610, 1400])
+
+
+def test_nothing_heard_for_longer_than_hold_leaves_no_estimate():
+    delay = LinkDelay(hold=1.0)
+    delay.on_sample(1.0, 0.9 - OFFSET)
+    assert delay.update(1.0, OFFSET) == pytest.approx(0.2)
+    assert delay.update(1.9, OFFSET) == pytest.approx(0.2)       # held through a short gap
+    assert delay.update(2.5, OFFSET) is None
+
+
+@pytest.mark.parametrize("bad", [None, math.nan, math.inf, -0.1])
+def test_a_round_trip_that_is_missing_or_not_finite_or_negative_counts_as_zero(bad):
+    from companion.control.l1 import compensation_delay
+    from companion.estimation.kalman import command_delay
+
+    assert round_trip(bad) == 0.0
+    assert command_delay(bad) == 0.0 and compensation_delay(bad, 0.05) == pytest.approx(0.05)
+    assert round_trip(0.3) == 0.3

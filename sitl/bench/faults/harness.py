@@ -54,18 +54,23 @@ START_DEPTH_M = 12.0
 
 class Sitl:
     def __init__(self, params_file: Path, *, params: dict[str, float] | None = None,
-                 signing_key: Path | None = None, depth: float = START_DEPTH_M) -> None:
+                 signing_key: Path | None = None, depth: float = START_DEPTH_M,
+                 sensors: str | None = None, duration_s: float = 900.0) -> None:
         self.ports = [_free_port(), _free_port()]
         self.params_file = params_file
         self.params = dict(params or {})
         self.signing_key = signing_key
         self.depth = depth
+        self.sensors = sensors            # rov-sitl's --sensors profile (None: its default, ideal)
+        self.duration_s = duration_s
         self.proc: subprocess.Popen | None = None
 
     def start(self, timeout: float = 30.0) -> None:
-        cmd = [sys.executable, "-m", "sitl.emulator.cli", "--quiet", "--duration", "900",
+        cmd = [sys.executable, "-m", "sitl.emulator.cli", "--quiet", "--duration", f"{self.duration_s:g}",
                "--params", str(self.params_file), "--param", "FS_PILOT_INPUT=0",
                "--depth", f"{self.depth:g}"]
+        if self.sensors is not None:
+            cmd += ["--sensors", self.sensors]
         for k, v in self.params.items():
             cmd += ["--param", f"{k}={v:g}"]
         if self.signing_key is not None:
@@ -111,10 +116,13 @@ class Ground:
         self.armed: list[tuple[float, bool, int]] = []
         self.lock = threading.Lock()
 
+    #: False: the topside is cut (no more heartbeats), as a tether cut above the vehicle
+    topside_on = True
+
     def beat_topside(self) -> None:
         """The topside's HEARTBEAT, once a second (what it receives is thrown away)."""
         now = time.monotonic()
-        if now - self._topside_hb >= 1.0:
+        if self.topside_on and now - self._topside_hb >= 1.0:
             self._topside_hb = now
             try:
                 self.topside.heartbeat()
@@ -187,9 +195,11 @@ class Observer(Ground):
     """:class:`Ground` read by a thread of its own (sample times are arrival times, whatever the
     companion does), plus the vehicle's truth: HEARTBEAT at 10 Hz (armed), LOCAL_POSITION_NED at
     20 Hz (the real position), the vehicle clock (SERVO_OUTPUT_RAW time_usec), and the
-    SERVOn_FUNCTION values (read at start, then from the PARAM_VALUE broadcasts)."""
+    SERVOn_FUNCTION values (read at start, then from the PARAM_VALUE broadcasts).
+    ``topside_ahead_s``: the topside's signing clock runs that far ahead (a topside PC whose clock
+    is fast), from its first frame on."""
 
-    def __init__(self, port: int, key: Any = None) -> None:
+    def __init__(self, port: int, key: Any = None, topside_ahead_s: float = 0.0) -> None:
         from sitl.harness.clients import MavClient
 
         self.obs = MavClient(port, source_system=250, heartbeat=True)
@@ -202,6 +212,7 @@ class Observer(Ground):
 
             for c in (self.obs, self.pilot, self.topside):
                 apply_signing(c.mav, key)
+            self.topside.mav.signing.timestamp += int(topside_ahead_s * 100_000)   # 10 us units
         self.samples: list[tuple[float, np.ndarray]] = []
         self.armed: list[tuple[float, bool, int]] = []
         self.lock = threading.Lock()

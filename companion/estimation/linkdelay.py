@@ -15,25 +15,28 @@ Two streams the vehicle sends anyway say the same much sooner:
   shows the values of the command sent at ``c_j`` (and not of the next one, sent at
   ``c_{j+1}``) says the command arrived in ``(c_j, c_{j+1}]`` ... as seen on the other clock:
   ``u = v - (c_j + c_{j+1}) / 2 = up - offset`` to half a tick. Only a command whose values no
-  neighbour repeats is identifiable; a report matching none, or several in a row, is skipped.
+  neighbour repeats is identifiable; a report matching none, or several in a row, is skipped,
+  and one that shows the newest command waits for its successor to be sent.
 
 Their sum ``d + u = down + up`` is the round trip with the clock offset gone exactly: no
-assumption that the link is symmetric and no TIMESYNC needed. Each is a median (a robust
-statistic: jitter, a burst of loss or a late report move it little): ``D`` over the samples
+assumption that the link is symmetric and no TIMESYNC needed. Each command-way estimate is
+paired with the sample way ``D`` when it was made (close in time, so a vehicle clock that runs
+at another rate, a loaded SITL, barely enters), and both are medians (robust statistics:
+jitter, a burst of loss or a late report move them little): ``D`` over the samples
 that arrived in the last ``window`` seconds (about 25 at the shipped 50 + 50 Hz; at least the
 last ``min_samples``, so a burst of loss keeps them, instead of the window's tail, which holds
 the most delayed samples), ``U`` over the
-last ``reports`` command-way estimates no older than ``hold`` seconds. The command way is
-measured later than the sample way (the report must come back), so while it catches up the
-command way is taken to have grown as much as the sample way has since ``U`` was measured
-(``D_ref``, the sample way at those estimates; only growth counts)::
+last ``reports`` pairs no older than ``hold`` seconds. The command way is measured later than
+the sample way (the report must come back), so while it catches up the round trip is taken to
+have grown by twice what the sample way has since the pairs were made (the command way as much
+as the sample way; ``D_ref``, the median sample way of the pairs; only growth counts)::
 
-    rtt = D + U + max(0, D - D_ref)
+    rtt = median(D_i + u_i) + 2 max(0, D - D_ref)
 
-Without command-way estimates (mixer output, ``servo_hz`` 0, held commands, before engage) the
-round trip is twice the samples' age on the vehicle clock (:class:`~companion.estimation.vclock.VehicleClock`,
-whose TIMESYNC offset assumes a symmetric link), and with no sample in the window for ``hold``
-seconds there is no estimate (the caller falls back to the TIMESYNC median).
+Without command-way estimates (mixer output, ``servo_hz`` 0, held commands, before engage), or
+with no sample for ``hold`` seconds, there is no estimate: the caller falls back to the TIMESYNC
+median. (Twice the samples' age on the vehicle clock would say as much only while the two clocks
+run at one rate: a loaded SITL that runs 20 % slow moves it by 0.2 s a second.)
 
 :func:`round_trip` is the one place a round trip is sanitised (missing, non-finite or negative
 counts as 0) for the delays built on it (:func:`companion.estimation.kalman.command_delay`,
@@ -63,7 +66,8 @@ def round_trip(rtt_s: float | None) -> float:
 
 @dataclass
 class _Way:
-    """One command-way estimate: ``u`` (s, up - offset) and the sample way ``d`` when it was made."""
+    """One command-way estimate, made at ``at`` (companion time): ``u`` (s, up - offset) and the
+    sample way ``d`` then."""
 
     at: float
     u: float
@@ -99,9 +103,10 @@ class LinkDelay:
         self._samples: deque[tuple[float, float]] = deque()   # (arrived, arrived - vehicle_s)
         self._commands: deque[tuple[float, dict[int, int]]] = deque()   # (sent, servo -> us)
         self._ways: deque[_Way] = deque(maxlen=self.reports)
+        self._waiting: deque[tuple[float, list[int]]] = deque(maxlen=4)   # reports of the newest command
         self._d: float | None = None            # the sample way's median, as last computed
         self.round_trip_s: float | None = None  # the estimate at the last :meth:`update`
-        self.command_way_known = False          # it used the command way (else the vehicle clock)
+        self.command_way_known = False          # a command-way estimate is recent (else no estimate)
 
     # -- inputs ------------------------------------------------------------------------------
     def on_sample(self, arrived: float, vehicle_s: float) -> None:
@@ -115,6 +120,9 @@ class LinkDelay:
             self._commands.append((float(now), {int(s): int(v) for s, v in outputs.items()}))
         while self._commands and self._commands[0][0] < now - self.history:
             self._commands.popleft()
+        waiting, self._waiting = list(self._waiting), deque(maxlen=4)
+        for vehicle_s, vals in waiting:       # the newest command they showed has a successor now
+            self._identify(vehicle_s, vals, wait=False)
 
     def on_output(self, vehicle_s: float, outputs: Iterable[int]) -> bool:
         """A SERVO_OUTPUT_RAW stamped ``vehicle_s`` (vehicle seconds, unwrapped) showing
@@ -122,18 +130,25 @@ class LinkDelay:
         Returns whether it did."""
         if not math.isfinite(vehicle_s) or self._d is None:
             return False
-        vals = list(outputs)
+        return self._identify(float(vehicle_s), list(outputs), wait=True)
+
+    def _identify(self, vehicle_s: float, vals: list[int], wait: bool) -> bool:
         cmds = self._commands
         j = len(cmds) - 1
         while j >= 0 and not self._shows(vals, cmds[j][1]):
             j -= 1
-        # the newest command shown must have a successor and differ from its predecessor
-        if j < 0 or j == len(cmds) - 1 or (j > 0 and self._shows(vals, cmds[j - 1][1])):
+        if j >= 0 and j == len(cmds) - 1:     # the newest: its successor bounds it, later
+            if wait:
+                self._waiting.append((vehicle_s, vals))
+            return False
+        # the command shown must differ from its predecessor
+        if j < 0 or self._d is None or (j > 0 and self._shows(vals, cmds[j - 1][1])):
             return False
         c0, c1 = cmds[j][0], cmds[j + 1][0]
         if c1 - c0 > 1.5 * self.period:
             return False
-        self._ways.append(_Way(c1, float(vehicle_s) - (c0 + c1) / 2.0, self._d))
+        seen = self._samples[-1][0] if self._samples else c1      # about when it was identified
+        self._ways.append(_Way(max(seen, c1), float(vehicle_s) - (c0 + c1) / 2.0, self._d))
         return True
 
     def _shows(self, vals: list[int], cmd: dict[int, int]) -> bool:
@@ -141,9 +156,8 @@ class LinkDelay:
                    for s, v in cmd.items())
 
     # -- the estimate ------------------------------------------------------------------------
-    def update(self, now: float, offset: float | None) -> float | None:
-        """The round trip at ``now`` (s; None: nothing recent to tell it), with ``offset`` the
-        vehicle clock's (:meth:`VehicleClock.offset`) for the fallback without command way."""
+    def update(self, now: float) -> float | None:
+        """The round trip at ``now`` (s; None: nothing recent to tell it)."""
         samples = self._samples
         while len(samples) > self.min_samples and samples[0][0] < now - self.window:
             samples.popleft()
@@ -153,14 +167,10 @@ class LinkDelay:
             self._d = None
         ways = [w for w in self._ways if now - w.at <= self.hold]
         self.command_way_known = bool(ways) and self._d is not None
-        if self._d is None:
+        if not self.command_way_known or self._d is None:
             self.round_trip_s = None
-        elif self.command_way_known:
-            u = statistics.median(w.u for w in ways)
-            d_ref = statistics.median(w.d for w in ways)
-            self.round_trip_s = max(self._d + u + max(self._d - d_ref, 0.0), 0.0)
-        elif offset is not None and math.isfinite(offset):
-            self.round_trip_s = max(2.0 * (self._d - offset), 0.0)
         else:
-            self.round_trip_s = None
+            paired = statistics.median(w.d + w.u for w in ways)
+            d_ref = statistics.median(w.d for w in ways)
+            self.round_trip_s = max(paired + 2.0 * max(self._d - d_ref, 0.0), 0.0)
         return self.round_trip_s

@@ -139,7 +139,7 @@ class Flight:
             else:
                 ref = max(ref, msg.time_boot_ms / 1e3)
                 delay.on_sample(arrived, msg.time_boot_ms / 1e3)
-        return delay.update(now, session.gates.clock.offset(now))
+        return delay.update(now)
 
     @property
     def round_trip(self) -> float | None:
@@ -154,10 +154,8 @@ class Flight:
         rtt = self.link_delay.round_trip_s
         if rtt is None or rtt / 2.0 <= self.cfg.max_delay:
             return ""
-        how = ("the vehicle's stamps and output reports" if self.link_delay.command_way_known
-               else "the vehicle's stamps on its clock")
-        return (f"{rtt * 500:.0f} ms each way (round trip {rtt * 1e3:.0f} ms from {how}) > "
-                f"link.max_delay {self.cfg.max_delay * 1e3:.0f} ms")
+        return (f"{rtt * 500:.0f} ms each way (round trip {rtt * 1e3:.0f} ms from the vehicle's stamps and "
+                f"output reports) > link.max_delay {self.cfg.max_delay * 1e3:.0f} ms")
 
     # -- the state the tick works on ----------------------------------------------------------
     def state(self, now: float) -> np.ndarray:

@@ -18,14 +18,14 @@ PERIOD = 0.05
 
 
 def fly(delay: LinkDelay, seconds: float, down, up, *, t0: float = 0.0, lost=lambda t: False,
-        offset: float | None = OFFSET):
+        clock_rate: float = 1.0):
     """Run the link from ``t0`` for ``seconds``; returns [(t, round trip)] per tick."""
     events = []                       # (companion time, kind, payload)
     k0 = int(round(t0 * 100))
     for k in range(k0, k0 + int(round(seconds * 100))):     # samples at 100 Hz (vehicle time)
         tv = k / 100.0
         if not lost(tv):
-            events.append((tv + down(tv), "sample", tv - OFFSET))
+            events.append((tv + down(tv), "sample", clock_rate * tv - OFFSET))
     sent = []                         # (companion time, value)
     for j in range(int(round(t0 / PERIOD)), int(round((t0 + seconds) / PERIOD))):
         tc = j * PERIOD
@@ -36,7 +36,7 @@ def fly(delay: LinkDelay, seconds: float, down, up, *, t0: float = 0.0, lost=lam
         tv = k / 10.0
         landed = [v for tc, v in sent if tc + up(tc) <= tv]
         if landed and not lost(tv):
-            events.append((tv + down(tv), "report", (tv - OFFSET, landed[-1])))
+            events.append((tv + down(tv), "report", (clock_rate * tv - OFFSET, landed[-1])))
     events.sort(key=lambda e: e[0])
     out, i = [], 0
     for j in range(int(round(t0 / PERIOD)), int(round((t0 + seconds) / PERIOD))):
@@ -50,7 +50,7 @@ def fly(delay: LinkDelay, seconds: float, down, up, *, t0: float = 0.0, lost=lam
             else:
                 delay.on_output(p[0], [p[1] + s for s in range(1, 9)])
             i += 1
-        out.append((tick, delay.update(tick, offset)))
+        out.append((tick, delay.update(tick)))
     return out
 
 
@@ -63,10 +63,6 @@ def test_the_round_trip_is_the_two_ways_with_the_clock_offset_gone():
     out = fly(delay, 4.0, const(0.04), const(0.03))
     assert delay.command_way_known
     assert out[-1][1] == pytest.approx(0.07, abs=0.03)
-    # the clock offset the caller believes does not enter it
-    delay2 = LinkDelay()
-    assert fly(delay2, 4.0, const(0.04), const(0.03), offset=OFFSET + 0.2)[-1][1] == \
-        pytest.approx(out[-1][1], abs=1e-9)
 
 
 def test_a_step_of_the_delay_is_seen_within_five_ticks():
@@ -117,36 +113,44 @@ def test_jitter_and_bursts_of_loss_move_the_median_little():
     assert 0.06 < min(vals) and max(vals) < 0.26, (min(vals), max(vals))
 
 
-def test_without_output_reports_it_is_twice_the_samples_age_on_the_vehicle_clock():
+def test_without_output_reports_there_is_no_estimate():
+    """Twice the samples' age on the vehicle clock would need the two clocks at one rate (a
+    loaded SITL is not): without the command way the caller keeps the TIMESYNC median."""
     delay = LinkDelay()
     for k in range(100):
         t = k * 0.01
         delay.on_sample(t + 0.08, t - OFFSET)
-    assert delay.update(1.08, OFFSET) == pytest.approx(0.16)
-    assert not delay.command_way_known
-    assert delay.update(1.08, None) is None          # no clock either: nothing to tell it
+    assert delay.update(1.08) is None and not delay.command_way_known
+
+
+def test_a_vehicle_clock_running_slow_barely_moves_the_estimate():
+    """A SITL at 80 % of real time: its stamps advance 0.8 s a second. The pairs of sample way
+    and command way are made close in time, so the round trip stays within 50 ms."""
+    delay = LinkDelay()
+    out = fly(delay, 6.0, const(0.05), const(0.05), clock_rate=0.8)
+    assert out[-1][1] == pytest.approx(0.1, abs=0.05)
 
 
 def test_an_output_report_that_identifies_no_single_command_is_skipped():
     delay = LinkDelay()
     delay.on_sample(1.0, 0.95 - OFFSET)
-    delay.update(1.0, OFFSET)
+    delay.update(1.0)
     for j in range(4):                       # the same values four ticks in a row
         delay.commanded(1.0 + j * PERIOD, {1: 1600, 2: 1400})
     delay.commanded(1.2, {1: 1610, 2: 1400})
     assert not delay.on_output(1.15 - OFFSET, [1600, 1400])     # which of the four?
     assert not delay.on_output(1.25 - OFFSET, [1700, 1400])     # never sent
-    assert not delay.on_output(1.25 - OFFSET, [1610, 1400])     # the newest: no successor yet
-    delay.commanded(1.25, {1: 1620, 2: 1400})
-    assert delay.on_output(1.3 - OFFSET, [1610, 1400])
+    assert not delay.on_output(1.25 - OFFSET, [1610, 1400])     # the newest: waits for its successor
+    delay.commanded(1.25, {1: 1620, 2: 1400})                   # ... which identifies it
+    assert delay.update(1.25) == pytest.approx(1.0 - 0.95 + 1.25 - 1.225)
 
 
 def test_nothing_heard_for_longer_than_hold_leaves_no_estimate():
     delay = LinkDelay(hold=1.0)
-    delay.on_sample(1.0, 0.9 - OFFSET)
-    assert delay.update(1.0, OFFSET) == pytest.approx(0.2)
-    assert delay.update(1.9, OFFSET) == pytest.approx(0.2)       # held through a short gap
-    assert delay.update(2.5, OFFSET) is None
+    fly(delay, 2.0, const(0.05), const(0.05))
+    assert delay.update(2.0) == pytest.approx(0.1, abs=0.03)
+    assert delay.update(2.8) == pytest.approx(0.1, abs=0.03)     # held through a short gap
+    assert delay.update(3.5) is None
 
 
 @pytest.mark.parametrize("bad", [None, math.nan, math.inf, -0.1])

@@ -64,7 +64,8 @@ def reboot_guard_missing(params: dict[str, float]) -> str:
 
     ArduSub stores the passthrough functions, so a reboot while engaged boots with the thrusters
     on RC channels 9-16; the guard script gives Motor1..8 back at boot (docs/reboot.md). Says
-    nothing when SCR_ENABLE was not read (a board built without scripting, or no answer).
+    nothing when SCR_ENABLE was not read (a board built without scripting, or no answer). Just
+    after a boot the script may not have added RGUARD_ENABLE yet (1.7 s on ArduSub 4.7 SITL).
     """
     if "SCR_ENABLE" not in params:
         return ""
@@ -72,8 +73,9 @@ def reboot_guard_missing(params: dict[str, float]) -> str:
     if int(params["SCR_ENABLE"]) == 0:
         return (f"SCR_ENABLE = 0: no reboot guard, an ArduSub reboot while engaged leaves the thrusters "
                 f"in passthrough: {fix}, set SCR_ENABLE = 1 and reboot (docs/reboot.md)")
-    if "RGUARD_ENABLE" not in params:
-        return f"SCR_ENABLE = 1 but the reboot guard is not running (no RGUARD_ENABLE): {fix} and reboot"
+    if "RGUARD_ENABLE" not in params:     # also just after a boot, before scripting has started
+        return (f"SCR_ENABLE = 1 but no RGUARD_ENABLE: the reboot guard is not installed (or not started "
+                f"yet, just after a boot): {fix} and reboot")
     if int(params["RGUARD_ENABLE"]) != 1:
         return "RGUARD_ENABLE = 0: the reboot guard is turned off: set RGUARD_ENABLE = 1"
     return ""

@@ -19,10 +19,12 @@ It acts only on a set the companion writes: FRAME_CONFIG 2 (VECTORED_6DOF, the B
 every one of SERVO1..8 either Motor1..8 or RCIN9..16, with each motor on one output once mapped
 back. Anything else (another frame, lights on an output) is left alone and said once.
 
-Needs: ArduSub 4.3 or later built with scripting (4.5 and 4.7 on a Navigator or an H7 board;
-not on 1 MB boards such as the Pixhawk 1), SCR_ENABLE = 1 and a reboot, and this file in the
-scripts folder: APM/scripts/ on the SD card (BlueOS: the autopilot's scripts folder, upload with
-MAVFTP), in SITL the scripts/ folder in ArduSub's working directory (run.sh: $RUNDIR/$I/scripts).
+Needs: ArduSub built with scripting, 4.5 or later (the API it uses is ArduPilot 4.3+; run on
+4.7 SITL only), on a Navigator or an H7 board (not on 1 MB boards such as the Pixhawk 1);
+SCR_ENABLE = 1 and a reboot (ArduSub's default is 0; scripting starts only at boot); this file
+in the scripts folder: APM/scripts/ on the SD card, the scripts/ folder of ArduSub's working
+directory on a Linux board (BlueOS with a Navigator), in SITL the scripts/ folder where ArduSub
+runs (run.sh: $RUNDIR/$I/scripts).
 It adds the parameter RGUARD_ENABLE (table key 46, default 1; 0 turns the guard off); the
 companion's preflight looks for it to know the guard is running (docs/reboot.md).
 ]]

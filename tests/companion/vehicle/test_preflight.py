@@ -93,7 +93,7 @@ def test_failsafes_that_agree_give_no_warning(over):
 @pytest.mark.parametrize("over,says", [
     (dict(SCR_ENABLE=0), "SCR_ENABLE = 0: no reboot guard"),
     (dict(SCR_ENABLE=0, RGUARD_ENABLE=1), "SCR_ENABLE = 0: no reboot guard"),   # installed, scripting off
-    (dict(SCR_ENABLE=1), "the reboot guard is not running (no RGUARD_ENABLE)"),  # the script is missing
+    (dict(SCR_ENABLE=1), "no RGUARD_ENABLE: the reboot guard is not installed"),  # or not started yet
     (dict(SCR_ENABLE=1, RGUARD_ENABLE=0), "set RGUARD_ENABLE = 1"),
 ])
 def test_a_vehicle_without_the_reboot_guard_is_one_warning_not_a_refusal(over, says):

@@ -33,6 +33,12 @@ as the sample way; ``D_ref``, the median sample way of the pairs; only growth co
 
     rtt = median(D_i + u_i) + 2 max(0, D - D_ref)
 
+That growth term is what the filter and the L1 follow at once; ``confirmed_s``, the median of
+the pairs alone, is what a release is judged on. The growth term cannot tell a longer sample
+way from a vehicle clock that slows down (a stalled SITL's samples, stamped late, look the
+same), the pairs can: they are made close in time, and a clock that runs at another rate
+barely enters them.
+
 Without command-way estimates (mixer output, ``servo_hz`` 0, held commands, before engage), or
 with no sample for ``hold`` seconds, there is no estimate: the caller falls back to the TIMESYNC
 median. (Twice the samples' age on the vehicle clock would say as much only while the two clocks
@@ -106,6 +112,7 @@ class LinkDelay:
         self._waiting: deque[tuple[float, list[int]]] = deque(maxlen=4)   # reports of the newest command
         self._d: float | None = None            # the sample way's median, as last computed
         self.round_trip_s: float | None = None  # the estimate at the last :meth:`update`
+        self.confirmed_s: float | None = None   # ... of the pairs alone (no growth assumed)
         self.command_way_known = False          # a command-way estimate is recent (else no estimate)
 
     # -- inputs ------------------------------------------------------------------------------
@@ -168,9 +175,10 @@ class LinkDelay:
         ways = [w for w in self._ways if now - w.at <= self.hold]
         self.command_way_known = bool(ways) and self._d is not None
         if not self.command_way_known or self._d is None:
-            self.round_trip_s = None
+            self.round_trip_s = self.confirmed_s = None
         else:
             paired = statistics.median(w.d + w.u for w in ways)
             d_ref = statistics.median(w.d for w in ways)
+            self.confirmed_s = max(paired, 0.0)
             self.round_trip_s = max(paired + 2.0 * max(self._d - d_ref, 0.0), 0.0)
         return self.round_trip_s

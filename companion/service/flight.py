@@ -149,9 +149,9 @@ class Flight:
         return self.session.link.rtt_median_s if rtt is None else rtt
 
     def delay_fault(self) -> str:
-        """Why the link is too slow to fly on (half the estimated round trip above
+        """Why the link is too slow to fly on (half the confirmed round trip above
         ``link.max_delay``), in one line; "" when it is not."""
-        rtt = self.link_delay.round_trip_s
+        rtt = self.link_delay.confirmed_s
         if rtt is None or rtt / 2.0 <= self.cfg.max_delay:
             return ""
         return (f"{rtt * 500:.0f} ms each way (round trip {rtt * 1e3:.0f} ms from the vehicle's stamps and "

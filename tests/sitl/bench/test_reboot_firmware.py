@@ -80,6 +80,9 @@ def test_a_reboot_in_passthrough_gives_the_pilot_the_thrusters_only_with_the_gua
     assert after["motor_seen_after_boot_s"] < 5.0, after
     assert after["functions"] == motors, after
     assert after["armed"] and after["joystick_us"] > 50, after
+    for text in res["texts"]:           # the script's own clock, when its boot message got through
+        if "at boot +" in text:
+            assert int(text.split("+")[1].split()[0]) < 5000, text
 
     disarmed = res["disarmed"]                           # passthrough left by a dead companion
     assert disarmed["armed_at_restore"] is False and 4.0 <= disarmed["restored_after_s"] <= 7.0, disarmed

@@ -198,7 +198,7 @@ class LockstepSetup:
 
 def lockstep_setup(c: Condition) -> LockstepSetup:
     """What ``c`` (as :func:`run_spec` flies it) is in lockstep (the module doc's table)."""
-    from sitl.campaign.sim import _current
+    from sitl.campaign.sim import _current, matched_tuning
     from sitl.emulator.core import load_sitl_config, sensor_profile
     from sitl.harness.lockstep import DEEP_START
     from sitl.world.disturbances import Condition as Water
@@ -223,7 +223,9 @@ def lockstep_setup(c: Condition) -> LockstepSetup:
         "params": {"FS_PILOT_INPUT": 0}}
     if spec.failed_thruster:
         emulator["fail_thruster"] = [(spec.failed_thruster, 0.0, "zero")]
-    return LockstepSetup(emulator, {"trajectory": spec.trajectory}, water)
+    # the companion's filter set for the emulated thrusters, as the campaign sets it
+    lag = matched_tuning(None, prof).actuator_lag
+    return LockstepSetup(emulator, {"trajectory": spec.trajectory, "tuning": {"actuator_lag": lag}}, water)
 
 
 # ---------------------------------------------------------------------------------------------

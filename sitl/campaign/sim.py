@@ -81,7 +81,8 @@ from companion.control.controller import ControllerConfig, TrackingController, l
 from companion.control.l1 import compensation_delay
 from companion.service.companion import at_rate
 from companion.service.flight import Counters, Flight
-from companion.estimation.kalman import KalmanEstimator, TickBatch, command_delay, delay_estimate
+from companion.estimation.kalman import (KalmanEstimator, KalmanTuning, TickBatch, command_delay,
+                                         delay_estimate)
 from companion.model import NU, NX, Rzyx, Vehicle, inverse_dynamics, load_vehicle
 from companion.mission.reference import Trajectory, load_trajectory
 from companion.safety.causes import Cause
@@ -139,6 +140,17 @@ def _trajectory(name: str) -> Trajectory:
 
 
 @functools.lru_cache(maxsize=None)
+def matched_tuning(tuning: KalmanTuning | None, profile) -> KalmanTuning:
+    """The companion's filter ``tuning`` set for the thrusters of the vehicle it flies: its
+    ``actuator_lag`` is the profile's thruster time constant. The shipped 0.1 s is a T200's; the
+    ``ideal`` profile's thrusters act at once, and a filter that expects a lag there refuses
+    most attitude samples of a brisk start (about 150 in a 10 s run, each re-initialising the
+    attitude and its torque estimate). An operator tunes ``estimator.kalman.actuator_lag`` for
+    the vehicle the same way."""
+    base = tuning if tuning is not None else KalmanTuning()
+    return dataclasses.replace(base, actuator_lag=float(profile.thruster_time_constant_s))
+
+
 def _profile(name: str):
     from sitl.emulator.core import load_sitl_config, sensor_profile
     return sensor_profile(load_sitl_config(), name)
@@ -409,7 +421,7 @@ def _fly(spec: RunSpec) -> dict:
                                           else 0.0, rng)
     kf = batch = None
     if spec.estimator != "none":
-        kf = KalmanEstimator(nominal, comp)
+        kf = KalmanEstimator(nominal, matched_tuning(comp.kalman, profile))
         kf.compile()                                  # once per worker (lru-cached): warm()
         batch = TickBatch()
     cmd_lat = int(round((profile.command_latency_s + spec.delay_s) / h))

@@ -14,12 +14,14 @@ is the link's, not rounded up to the tick.
 
 from __future__ import annotations
 
+import dataclasses
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from companion.estimation.kalman import KalmanTuning
 from companion.safety.supervisor import Mode
 from companion.service.companion import Companion, TickReport
 from companion.vehicle.ardusub import GUIDED, passthrough_function
@@ -114,14 +116,17 @@ def engage_by_pilot(f: Any, via_mode: bool = True) -> None:
 
 @contextmanager
 def flight(*, engage_now: bool = False, emulator: dict[str, Any] | None = None,
-           config: str = "companion.yaml", prepare: bool = True, **overrides: Any) -> Iterator[Flight]:
+           config: str = "companion.yaml", prepare: bool = True, tuning: dict[str, Any] | None = None,
+           **overrides: Any) -> Iterator[Flight]:
     """An emulator (lockstep, loopback, free port), a GCS client (system 250), the topside
     (QGroundControl as 255/190 on a second port, heartbeating each simulated second: the
     companion's ``link.topside: required`` default sees it through the emulator's routing) and
     a companion.
 
     ``prepare``: build the controller before the link opens, as ``rov-companion run`` does
-    (False: the companion builds it beside its loop once connected).
+    (False: the companion builds it beside its loop once connected). ``tuning``: fields of the
+    filter's tuning (``estimator.kalman``) to change, e.g. the thrusters' ``actuator_lag`` of
+    the emulated vehicle.
     """
     opts = dict(emulator or {})
     opts.setdefault("x0", DEEP_START)
@@ -129,6 +134,8 @@ def flight(*, engage_now: bool = False, emulator: dict[str, Any] | None = None,
     with running_emulator(lockstep=True, **opts) as emu:
         url = f"tcp:127.0.0.1:{emu.ports[0]}"
         cfg = load_companion_config(config, connect=url, **overrides)
+        if tuning:
+            cfg = dataclasses.replace(cfg, kalman=dataclasses.replace(cfg.kalman or KalmanTuning(), **tuning))
         comp = Companion(cfg, engage_now=engage_now, clock=lambda: emu.time)
         if prepare:
             comp.prepare()

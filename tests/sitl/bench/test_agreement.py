@@ -70,12 +70,15 @@ def test_the_lockstep_setup_adds_the_delay_to_the_profiles_latency_and_switches_
     np.testing.assert_allclose(setup.current.velocity, (0.0, 0.8, 0.0), atol=1e-12)
     assert emu["x0"][2] == START_DEPTH_M["sine"]
     assert emu["seed"] == c.seed
-    assert setup.overrides == {"trajectory": "sine"}
+    # the companion's filter set for the emulated thrusters, as the campaign sets it
+    assert setup.overrides == {"trajectory": "sine",
+                               "tuning": {"actuator_lag": prof.thruster_time_constant_s}}
 
 
 def test_the_lockstep_setup_of_an_ideal_still_condition_has_no_delay_no_current_and_no_dead_motor():
     setup = lockstep_setup(Condition("helix", "ideal", 0, 0.0))
     assert setup.emulator["link_latency_s"] == 0.0
+    assert setup.overrides["tuning"] == {"actuator_lag": 0.0}   # instant thrusters
     assert "fail_thruster" not in setup.emulator
     assert setup.current.kind == "none"
     assert setup.emulator["x0"][2] == START_DEPTH_M["helix"]

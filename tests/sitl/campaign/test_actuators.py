@@ -223,3 +223,20 @@ def test_envelope_png_is_written_with_the_pass_rate_against_the_current(tmp_path
             assert all(p[3] is None or 0.0 <= p[3] <= 1.0 for p in pts)
     files = figures(tmp_path, rows, s, camp)
     assert tmp_path / "envelope.png" in files and (tmp_path / "envelope.png").stat().st_size > 0
+
+
+@pytest.mark.integration
+def test_the_filter_expects_the_thrusters_of_the_vehicle_it_flies() -> None:
+    """Ideal sensors (thrusters that act at once) with 100 ms each way: a filter tuned for a
+    T200's 0.1 s lag refused about 150 attitude samples in these 10 s, re-initialising the
+    attitude and its torque estimate each time; matched to the vehicle it refuses almost none."""
+    from sitl.campaign.sim import _profile, fly, matched_tuning
+
+    assert matched_tuning(None, _profile("ideal")).actuator_lag == 0.0
+    assert matched_tuning(None, _profile("realistic")).actuator_lag == \
+        _profile("realistic").thruster_time_constant_s > 0.0
+    row = fly(dataclasses.replace(run_spec(load_campaign("campaigns/full.yaml"), 3),
+                                  delay_s=0.1))
+    assert row["sensors"] == "ideal" and row["estimator"] == "kalman"
+    assert row["estimator_rejected"] <= 10, row["estimator_rejected"]
+    assert not row["failed"]

@@ -10,6 +10,7 @@ physics:
 vehicle_setup:                 # parameters the README's vehicle setup changes from ArduSub's defaults
                                # (config/params/): the emulated Heavy is one set up for the companion
   RC_OVERRIDE_TIME: 1.0        # s (default 3): companion/vehicle/preflight.py refuses more than output.max_override_time
+  SCR_ENABLE: 1                # (default 0) with the reboot guard installed: a boot gives Motor1..8 back (docs/reboot.md)
 start:                       # initial state; not a paper number (the companion places its reference)
   eta: [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]   # x y z (m, NED) roll pitch yaw (rad): 1 m below the surface
   nu: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]    # u v w (m/s) p q r (rad/s), body FRD

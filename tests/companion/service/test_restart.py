@@ -24,7 +24,8 @@ pytestmark = pytest.mark.integration   # drives the emulator, a subprocess or a 
 GUIDED, MANUAL = 4, 19
 MOTORS = list(range(33, 41))
 PASSTHROUGH = list(range(59, 67))
-PARAMS = {"FS_PILOT_INPUT": 0}     # no joystick in this test: no pilot-input failsafe
+PARAMS = {"FS_PILOT_INPUT": 0,     # no joystick in this test: no pilot-input failsafe
+          "SCR_ENABLE": 0}         # no reboot guard (docs/reboot.md): the companion's own repair
 
 
 def free_port() -> int:

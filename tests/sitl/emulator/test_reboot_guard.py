@@ -7,6 +7,7 @@ import pytest
 from companion.vehicle.ardusub import motor_function, passthrough_function
 from sitl.emulator.ardusub import MODES, ArduSub
 from sitl.emulator.params import ParamStore, load_profile
+from sitl.harness.clients import MavClient, running_emulator
 
 MOTORS = [motor_function(m) for m in range(1, 9)]
 
@@ -83,3 +84,15 @@ def test_a_set_the_companion_did_not_write_is_left_alone(over):
     before = functions(sub)
     sub.reboot(1.0)
     assert functions(sub) == before
+
+
+@pytest.mark.integration
+def test_over_mavlink_the_emulated_heavy_has_the_guard_and_a_reboot_restores():
+    """config/sitl.yaml's vehicle is set up as the README says, guard included: PARAM_SET of
+    RCIN9..16, MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, and SERVO1..8 read back as Motor1..8."""
+    with running_emulator(lockstep=True) as emu, MavClient(emu.ports[0]) as gcs:
+        assert gcs.get_param("SCR_ENABLE") == 1 and gcs.get_param("RGUARD_ENABLE") == 1
+        for m in range(1, 9):
+            assert gcs.set_param(f"SERVO{m}_FUNCTION", passthrough_function(m)) == passthrough_function(m)
+        assert gcs.command(246, 1).result == 0
+        assert [gcs.get_param(f"SERVO{m}_FUNCTION") for m in range(1, 9)] == MOTORS

@@ -10,39 +10,31 @@ Two streams the vehicle sends anyway say the same much sooner:
   (:attr:`companion.vehicle.link.Link.stamped`): ``d = arrived - vehicle_s = offset + down``,
   with ``offset`` the (unknown, constant) difference of the two clocks and ``down`` the sample's
   way to the companion.
-- **The command way.** SERVO_OUTPUT_RAW shows, at its stamp ``v`` (vehicle time), the PWM
-  ArduSub writes. In passthrough that is exactly the override last received, so a report that
-  shows the values of the command sent at ``c_j`` (and not of the next one, sent at
-  ``c_{j+1}``) says the command arrived in ``(c_j, c_{j+1}]`` ... as seen on the other clock:
+- **The command way.** RC_CHANNELS (at the loop rate) shows, at its stamp ``v`` (vehicle time),
+  every override channel as ArduSub received it, and SERVO_OUTPUT_RAW the PWM it writes: in
+  passthrough exactly the override channel of each motor. So a report that shows the values of
+  the command sent at ``c_j`` (and not of the next one, sent at ``c_{j+1}``) says the command
+  arrived in ``(c_j, c_{j+1}]`` ... as seen on the other clock:
   ``u = v - (c_j + c_{j+1}) / 2 = up - offset`` to half a tick. Only a command whose values no
   neighbour repeats is identifiable; a report matching none, or several in a row, is skipped,
   and one that shows the newest command waits for its successor to be sent.
 
 Their sum ``d + u = down + up`` is the round trip with the clock offset gone exactly: no
 assumption that the link is symmetric and no TIMESYNC needed. Each command-way estimate is
-paired with the sample way ``D`` when it was made (close in time, so a vehicle clock that runs
-at another rate, a loaded SITL, barely enters), and both are medians (robust statistics:
-jitter, a burst of loss or a late report move them little): ``D`` over the samples
-that arrived in the last ``window`` seconds (about 25 at the shipped 50 + 50 Hz; at least the
-last ``min_samples``, so a burst of loss keeps them, instead of the window's tail, which holds
-the most delayed samples), ``U`` over the
-last ``reports`` pairs no older than ``hold`` seconds. The command way is measured later than
-the sample way (the report must come back), so while it catches up the round trip is taken to
-have grown by twice what the sample way has since the pairs were made (the command way as much
-as the sample way; ``D_ref``, the median sample way of the pairs; only growth counts)::
+paired with the sample way ``D`` at the report's own vehicle time: the median of the samples
+stamped within ``window / 2`` of it (about 25 at the shipped 50 + 50 Hz; else the median of
+the last ``window`` seconds of arrivals, at least the last ``min_samples``, so a burst of loss
+keeps them instead of the window's tail, which holds the most delayed samples). The estimate
+is the median of the last ``reports`` pairs no older than ``hold`` seconds: a robust statistic,
+which jitter, a burst of loss or a late report move little. Measured at one vehicle time, a
+pair does not depend on the vehicle clock's rate (a loaded SITL runs slow); twice the samples'
+growing age would not tell a longer way from a clock that slows down, and neither would the
+sample way alone. With RC_CHANNELS at 20 Hz and
+SERVO_OUTPUT_RAW at 10 Hz a step of the delay is followed about ``up + down + 0.1`` s after it.
 
-    rtt = median(D_i + u_i) + 2 max(0, D - D_ref)
-
-That growth term is what the filter and the L1 follow at once; ``confirmed_s``, the median of
-the pairs alone, is what a release is judged on. The growth term cannot tell a longer sample
-way from a vehicle clock that slows down (a stalled SITL's samples, stamped late, look the
-same), the pairs can: they are made close in time, and a clock that runs at another rate
-barely enters them.
-
-Without command-way estimates (mixer output, ``servo_hz`` 0, held commands, before engage), or
-with no sample for ``hold`` seconds, there is no estimate: the caller falls back to the TIMESYNC
-median. (Twice the samples' age on the vehicle clock would say as much only while the two clocks
-run at one rate: a loaded SITL that runs 20 % slow moves it by 0.2 s a second.)
+Without command-way estimates (``servo_hz`` 0 and no RC_CHANNELS, held commands, before engage),
+or with no sample for ``hold`` seconds, there is no estimate: the caller falls back to the
+TIMESYNC median.
 
 :func:`round_trip` is the one place a round trip is sanitised (missing, non-finite or negative
 counts as 0) for the delays built on it (:func:`companion.estimation.kalman.command_delay`,
@@ -56,7 +48,7 @@ from __future__ import annotations
 import math
 import statistics
 from collections import deque
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 __all__ = ["LinkDelay", "round_trip"]
@@ -102,44 +94,45 @@ class LinkDelay:
         self.window, self.reports, self.hold = float(window), int(reports), float(hold)
         self.period, self.tolerance, self.history = float(period), int(tolerance), float(history)
         self.min_samples = max(int(min_samples), 1)
+        self.keep = max(2.0 * self.window, 1.0)   # s of samples kept for pairing with late reports
         self.reset()
 
     def reset(self) -> None:
         """Forget everything (a new link, or the vehicle rebooted)."""
-        self._samples: deque[tuple[float, float]] = deque()   # (arrived, arrived - vehicle_s)
+        #: (arrived, arrived - vehicle_s, vehicle_s), the last ``keep`` s of arrivals
+        self._samples: deque[tuple[float, float, float]] = deque()
         self._commands: deque[tuple[float, dict[int, int]]] = deque()   # (sent, servo -> us)
         self._ways: deque[_Way] = deque(maxlen=self.reports)
-        self._waiting: deque[tuple[float, list[int]]] = deque(maxlen=4)   # reports of the newest command
+        self._waiting: deque[tuple[float, dict[int, int]]] = deque(maxlen=8)   # reports of the newest command
         self._d: float | None = None            # the sample way's median, as last computed
         self.round_trip_s: float | None = None  # the estimate at the last :meth:`update`
-        self.confirmed_s: float | None = None   # ... of the pairs alone (no growth assumed)
         self.command_way_known = False          # a command-way estimate is recent (else no estimate)
 
     # -- inputs ------------------------------------------------------------------------------
     def on_sample(self, arrived: float, vehicle_s: float) -> None:
         """A telemetry sample stamped ``vehicle_s`` (vehicle seconds) arrived at ``arrived``."""
         if math.isfinite(arrived) and math.isfinite(vehicle_s):
-            self._samples.append((float(arrived), float(arrived) - float(vehicle_s)))
+            self._samples.append((float(arrived), float(arrived) - float(vehicle_s), float(vehicle_s)))
 
     def commanded(self, now: float, outputs: Mapping[int, int]) -> None:
-        """The override sent at ``now``, as the servo outputs it drives (servo -> us)."""
+        """The override sent at ``now`` (RC channel -> us)."""
         if outputs:
             self._commands.append((float(now), {int(s): int(v) for s, v in outputs.items()}))
         while self._commands and self._commands[0][0] < now - self.history:
             self._commands.popleft()
-        waiting, self._waiting = list(self._waiting), deque(maxlen=4)
+        waiting, self._waiting = list(self._waiting), deque(maxlen=8)
         for vehicle_s, vals in waiting:       # the newest command they showed has a successor now
             self._identify(vehicle_s, vals, wait=False)
 
-    def on_output(self, vehicle_s: float, outputs: Iterable[int]) -> bool:
-        """A SERVO_OUTPUT_RAW stamped ``vehicle_s`` (vehicle seconds, unwrapped) showing
-        ``outputs`` (servo1_raw, ...): a command-way estimate when it identifies one command.
-        Returns whether it did."""
+    def on_output(self, vehicle_s: float, shown: Mapping[int, int]) -> bool:
+        """A report stamped ``vehicle_s`` (vehicle seconds) showing the override channels as
+        ``shown`` (RC channel -> us: RC_CHANNELS, or SERVO_OUTPUT_RAW through the passthrough
+        map): a command-way estimate when it identifies one command. Returns whether it did."""
         if not math.isfinite(vehicle_s) or self._d is None:
             return False
-        return self._identify(float(vehicle_s), list(outputs), wait=True)
+        return self._identify(float(vehicle_s), dict(shown), wait=True)
 
-    def _identify(self, vehicle_s: float, vals: list[int], wait: bool) -> bool:
+    def _identify(self, vehicle_s: float, vals: dict[int, int], wait: bool) -> bool:
         cmds = self._commands
         j = len(cmds) - 1
         while j >= 0 and not self._shows(vals, cmds[j][1]):
@@ -155,30 +148,38 @@ class LinkDelay:
         if c1 - c0 > 1.5 * self.period:
             return False
         seen = self._samples[-1][0] if self._samples else c1      # about when it was identified
-        self._ways.append(_Way(max(seen, c1), float(vehicle_s) - (c0 + c1) / 2.0, self._d))
+        self._ways.append(_Way(max(seen, c1), vehicle_s - (c0 + c1) / 2.0, self._way_at(vehicle_s)))
         return True
 
-    def _shows(self, vals: list[int], cmd: dict[int, int]) -> bool:
-        return all(0 < s <= len(vals) and abs(int(vals[s - 1]) - v) <= self.tolerance
-                   for s, v in cmd.items())
+    def _way_at(self, vehicle_s: float) -> float | None:
+        """The sample way of the samples stamped within ``window / 2`` of ``vehicle_s`` (at least
+        3 of them), else the latest median: measured at one vehicle time with the report, so the
+        vehicle clock's rate does not enter the pair."""
+        half = self.window / 2.0
+        near = [d for _, d, vs in self._samples if abs(vs - vehicle_s) <= half]
+        return statistics.median(near) if len(near) >= 3 else self._d
+
+    def _shows(self, vals: dict[int, int], cmd: dict[int, int]) -> bool:
+        return bool(cmd) and all(ch in vals and abs(int(vals[ch]) - v) <= self.tolerance
+                                 for ch, v in cmd.items())
 
     # -- the estimate ------------------------------------------------------------------------
     def update(self, now: float) -> float | None:
         """The round trip at ``now`` (s; None: nothing recent to tell it)."""
         samples = self._samples
-        while len(samples) > self.min_samples and samples[0][0] < now - self.window:
+        while len(samples) > self.min_samples and samples[0][0] < now - self.keep:
             samples.popleft()
         if samples and now - samples[-1][0] <= self.hold:
-            self._d = statistics.median(d for _, d in samples)
+            recent = [d for t, d, _ in samples if t >= now - self.window]
+            if len(recent) < self.min_samples:
+                recent = [d for _, d, _ in list(samples)[-self.min_samples:]]
+            self._d = statistics.median(recent)
         else:
             self._d = None
         ways = [w for w in self._ways if now - w.at <= self.hold]
         self.command_way_known = bool(ways) and self._d is not None
         if not self.command_way_known or self._d is None:
-            self.round_trip_s = self.confirmed_s = None
+            self.round_trip_s = None
         else:
-            paired = statistics.median(w.d + w.u for w in ways)
-            d_ref = statistics.median(w.d for w in ways)
-            self.confirmed_s = max(paired, 0.0)
-            self.round_trip_s = max(paired + 2.0 * max(self._d - d_ref, 0.0), 0.0)
+            self.round_trip_s = max(statistics.median(w.d + w.u for w in ways), 0.0)
         return self.round_trip_s

@@ -36,7 +36,8 @@ from companion.service.settings import CompanionConfig
 from companion.thrust.allocation import Allocator, thrusts_to_pwm
 from companion.thrust.health import ThrusterHealth, replan_allocator
 from companion.thrust.thrusters import ThrusterConfig
-from companion.vehicle.ardusub import MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING, passthrough_function
+from companion.vehicle.ardusub import (MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING, PWM_MAX, PWM_MIN,
+                                       passthrough_function)
 from companion.vehicle.output import NEUTRAL8, MixerOutput, PassthroughOutput
 
 __all__ = ["Flight", "TickReport", "Counters", "MissionRefused"]
@@ -131,11 +132,18 @@ class Flight:
             delay.reset()
         stamped = session.link.stamped
         ref = session.gates.att.last_boot_ms / 1e3
+        setup = session.setup
+        servos = setup.servo_of_motor if setup is not None and isinstance(self.output, PassthroughOutput) else {}
         while stamped:
             arrived, msg = stamped.popleft()
-            if msg.get_type() == "SERVO_OUTPUT_RAW":
-                delay.on_output(unwrap_us(int(msg.time_usec), ref),
-                                [int(getattr(msg, f"servo{i}_raw", 0) or 0) for i in range(1, 17)])
+            kind = msg.get_type()
+            if kind == "SERVO_OUTPUT_RAW":      # in passthrough servo s(m) copies channel 8 + m
+                if servos:
+                    delay.on_output(unwrap_us(int(msg.time_usec), ref),
+                                    {8 + m: int(getattr(msg, f"servo{s}_raw", 0) or 0) for m, s in servos.items()})
+            elif kind == "RC_CHANNELS":          # every override channel as received
+                delay.on_output(msg.time_boot_ms / 1e3,
+                                {ch: int(getattr(msg, f"chan{ch}_raw", 0) or 0) for ch in range(1, 19)})
             else:
                 ref = max(ref, msg.time_boot_ms / 1e3)
                 delay.on_sample(arrived, msg.time_boot_ms / 1e3)
@@ -149,9 +157,9 @@ class Flight:
         return self.session.link.rtt_median_s if rtt is None else rtt
 
     def delay_fault(self) -> str:
-        """Why the link is too slow to fly on (half the confirmed round trip above
+        """Why the link is too slow to fly on (half the estimated round trip above
         ``link.max_delay``), in one line; "" when it is not."""
-        rtt = self.link_delay.confirmed_s
+        rtt = self.link_delay.round_trip_s
         if rtt is None or rtt / 2.0 <= self.cfg.max_delay:
             return ""
         return (f"{rtt * 500:.0f} ms each way (round trip {rtt * 1e3:.0f} ms from the vehicle's stamps and "
@@ -196,11 +204,9 @@ class Flight:
             return
         self._takeover_sent = link.overrides_sent
         self.session.takeover.commanded(now, link.last_override)
-        setup = self.session.setup
-        if isinstance(self.output, PassthroughOutput) and setup is not None:   # servo n shows RCIN(8 + m)
-            sent = link.last_override
-            self.link_delay.commanded(now, {s: sent[8 + m] for m, s in setup.servo_of_motor.items()
-                                            if 8 + m in sent})
+        # the channels that carry a pulse (not the ignore / release codes), for the delay estimate
+        self.link_delay.commanded(now, {ch: v for ch, v in link.last_override.items()
+                                        if PWM_MIN <= v <= PWM_MAX})
 
     # -- engage -----------------------------------------------------------------------------
     def engage(self, now: float, x: np.ndarray) -> None:

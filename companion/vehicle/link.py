@@ -41,8 +41,8 @@ round trip is what the link took, to a few ms, not rounded up to the 50 ms tick 
 this: 100/150/250/300 ms at 35/70/105/143 ms each way, from the emulator both in lockstep and
 through the fault proxy in real time). The lockstep harness (sitl.harness.lockstep) does the
 same on simulated time: it advances one physics step at a time and calls :meth:`Link.receive`
-after each. TIMESYNC uses the stamp, and ATTITUDE, LOCAL_POSITION_NED and SERVO_OUTPUT_RAW are
-kept with it in :attr:`Link.stamped` (the link's delay from the vehicle's own stamps,
+after each. TIMESYNC uses the stamp, and ATTITUDE, LOCAL_POSITION_NED, SERVO_OUTPUT_RAW and
+RC_CHANNELS are kept with it in :attr:`Link.stamped` (the link's delay from the vehicle's own stamps,
 companion.estimation.linkdelay); the other messages are timed by the poll that hands them on
 (the service acts on them at the tick).
 """
@@ -110,8 +110,8 @@ TIMESYNC_MAX_AGE_S = 10.0         #: a ts1 older than this is forgotten (an answ
 TIMESYNC_MEDIAN_OF = 9
 TIMESYNC_KEEP = 64
 #: messages whose vehicle stamp is kept with their arrival stamp in :attr:`Link.stamped`
-STAMPED_TYPES = frozenset({"ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW"})
-STAMPED_KEEP = 1024               #: ~5 s of the shipped 50 + 50 + 10 Hz
+STAMPED_TYPES = frozenset({"ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "RC_CHANNELS"})
+STAMPED_KEEP = 1024               #: ~8 s of the shipped 50 + 50 + 10 + 20 Hz
 GCS_PEERS_KEEP = 32               #: GCS peers remembered (the oldest forgotten first)
 STATUSTEXT_CHUNKS = 4             #: a STATUSTEXT longer than 50 characters: at most this many chunks
 

@@ -1,9 +1,9 @@
 """The link's round trip from the vehicle's stamps and output reports (issue 23, item 7).
 
 A simulated link: the vehicle's clock runs ``OFFSET`` s behind the companion's, samples leave
-the vehicle at 100 Hz and arrive ``down(t)`` later, the companion commands every 50 ms with
-values no neighbour repeats, a command lands ``up(t)`` later and the vehicle reports its outputs
-at 10 Hz. Everything is pure: no sockets, no sleeps.
+the vehicle at 100 Hz and arrive ``down(t)`` later, the companion commands channels 9-16 every 50 ms
+with values no neighbour repeats, a command lands ``up(t)`` later and the vehicle reports the
+channels at 20 Hz (RC_CHANNELS at the loop rate). Everything is pure: no sockets, no sleeps.
 """
 
 import math
@@ -32,8 +32,8 @@ def fly(delay: LinkDelay, seconds: float, down, up, *, t0: float = 0.0, lost=lam
         value = 1500 + (j * 37) % 300          # never the same twice in a row
         sent.append((tc, value))
         events.append((tc, "command", value))
-    for k in range(int(round(t0 * 10)), int(round((t0 + seconds) * 10))):   # reports at 10 Hz
-        tv = k / 10.0
+    for k in range(int(round(t0 * 20)), int(round((t0 + seconds) * 20))):   # reports at 20 Hz
+        tv = k / 20.0
         landed = [v for tc, v in sent if tc + up(tc) <= tv]
         if landed and not lost(tv):
             events.append((tv + down(tv), "report", (clock_rate * tv - OFFSET, landed[-1])))
@@ -46,9 +46,9 @@ def fly(delay: LinkDelay, seconds: float, down, up, *, t0: float = 0.0, lost=lam
             if kind == "sample":
                 delay.on_sample(t, p)
             elif kind == "command":
-                delay.commanded(t, {s: p + s for s in range(1, 9)})
+                delay.commanded(t, {ch: p + ch for ch in range(9, 17)})
             else:
-                delay.on_output(p[0], [p[1] + s for s in range(1, 9)])
+                delay.on_output(p[0], {ch: p[1] + ch for ch in range(9, 17)})
             i += 1
         out.append((tick, delay.update(tick)))
     return out
@@ -65,26 +65,28 @@ def test_the_round_trip_is_the_two_ways_with_the_clock_offset_gone():
     assert out[-1][1] == pytest.approx(0.07, abs=0.03)
 
 
-def test_a_step_of_the_delay_is_seen_within_five_ticks():
+def test_a_step_of_the_delay_is_seen_within_five_ticks_of_its_round_trip():
     """150 ms more each way from t = 3 s: the estimate reaches the new round trip within 5
-    ticks of the first late sample's arrival (the TIMESYNC median takes 5 s)."""
+    ticks of the first command that went the long way coming back (the TIMESYNC median takes
+    5 s)."""
     step = lambda t: 0.03 + (0.15 if t >= 3.0 else 0.0)    # noqa: E731
     delay = LinkDelay()
     out = fly(delay, 6.0, step, step)
-    first_late = 3.0 + 0.18
+    first_late = 3.0 + 0.36
     seen = next(t for t, rtt in out if t > 3.0 and rtt is not None and rtt >= 0.30)
     assert seen - first_late <= 5 * PERIOD + 1e-9, seen
     assert out[-1][1] == pytest.approx(0.36, abs=0.03)
 
 
-def test_a_delay_growing_within_a_second_is_seen_crossing_the_bound_within_a_quarter_second():
+def test_a_delay_growing_within_a_second_is_seen_crossing_the_bound_within_half_a_second():
     """50 -> 300 ms each way within a second from t = 3 s: the estimate crosses 2 x 175 ms
-    (link.max_delay) at most 0.3 s after the link does (t = 3.5 s), and never runs ahead of it."""
+    (link.max_delay) at most 0.5 s after the link does (t = 3.5 s: a command that went the
+    long way must come back first), and never runs ahead of it."""
     grow = lambda t: 0.05 + 0.25 * min(max(t - 3.0, 0.0), 1.0)     # noqa: E731
     delay = LinkDelay()
     out = fly(delay, 6.0, grow, grow)
     crossed = next(t for t, rtt in out if rtt is not None and rtt > 0.35)
-    assert 3.5 < crossed <= 3.8, crossed
+    assert 3.5 < crossed <= 4.0, crossed
     assert all(rtt <= 2 * grow(t) + 0.025 for t, rtt in out if rtt is not None)
     assert out[-1][1] == pytest.approx(0.6, abs=0.03)
 
@@ -136,12 +138,13 @@ def test_an_output_report_that_identifies_no_single_command_is_skipped():
     delay.on_sample(1.0, 0.95 - OFFSET)
     delay.update(1.0)
     for j in range(4):                       # the same values four ticks in a row
-        delay.commanded(1.0 + j * PERIOD, {1: 1600, 2: 1400})
-    delay.commanded(1.2, {1: 1610, 2: 1400})
-    assert not delay.on_output(1.15 - OFFSET, [1600, 1400])     # which of the four?
-    assert not delay.on_output(1.25 - OFFSET, [1700, 1400])     # never sent
-    assert not delay.on_output(1.25 - OFFSET, [1610, 1400])     # the newest: waits for its successor
-    delay.commanded(1.25, {1: 1620, 2: 1400})                   # ... which identifies it
+        delay.commanded(1.0 + j * PERIOD, {9: 1600, 10: 1400})
+    delay.commanded(1.2, {9: 1610, 10: 1400})
+    assert not delay.on_output(1.15 - OFFSET, {9: 1600, 10: 1400})    # which of the four?
+    assert not delay.on_output(1.25 - OFFSET, {9: 1700, 10: 1400})    # never sent
+    assert not delay.on_output(1.25 - OFFSET, {10: 1400})             # channel 9 not shown
+    assert not delay.on_output(1.25 - OFFSET, {9: 1610, 10: 1400})    # the newest: waits for its successor
+    delay.commanded(1.25, {9: 1620, 10: 1400})                        # ... which identifies it
     assert delay.update(1.25) == pytest.approx(1.0 - 0.95 + 1.25 - 1.225)
 
 

@@ -15,13 +15,14 @@ link:
                                 # companion releases ("link latency") and refuses to engage: commands land late.
                                 # rov-bench latency: stable with the filter and compensation up to 150 ms each
                                 # way (a 350 ms round trip as measured: + one 50 ms tick), not at 200 ms
-  max_delay: 0.175              # s one way, as seen within a few ticks from the vehicle's own stamps (sample
-                                # arrival - time_boot_ms) and SERVO_OUTPUT_RAW (when our PWM reached the outputs):
-                                # above it the companion releases ("link latency") rather than fly on. Below it the
-                                # filter and the L1 follow the measured delay at once. docs/link-delay.md: the loop
-                                # loses stability at 190 ms each way in surge with a 40 % lighter truth
-                                # (rov-bench l1-delay), and rov-bench latency flies 150 ms, not 200 ms
-  delay_window: 0.25            # s of sample arrivals whose median is the sample way (robust to jitter and loss)
+  max_delay: 0.175              # s one way: half the round trip seen within ticks from the vehicle's own stamps
+                                # (ATTITUDE / LOCAL_POSITION_NED arrival - time_boot_ms) and its reports of our
+                                # overrides (RC_CHANNELS, SERVO_OUTPUT_RAW), above which the companion releases
+                                # ("link latency") and refuses to engage; below it the filter and the L1 follow the
+                                # measured delay at once (docs/link-delay.md). rov-bench l1-delay: the loop loses
+                                # stability at 190 ms each way in surge with a 40 % lighter truth; rov-bench latency
+                                # flies 150 ms each way, not 200 ms
+  delay_window: 0.25            # s of samples whose median is the sample way (robust to jitter and loss)
   topside: required             # required: engage only while the topside GCS (another component of system 255,
                                 # e.g. QGroundControl 255/190) is heard; a topside lost for FS_GCS_TIMEOUT releases and
                                 # the companion goes quiet so that ArduSub's GCS failsafe acts [4.4].
@@ -91,7 +92,7 @@ mission:
     depth: null                 # m (z down); null: the depth at engage
 controller:
   file: controller.yaml         # NMPC + L1 presets
-  preset: realtime              # NMPC by real-time iteration (HPIPM, compiled); "tracking" = full IPOPT solve
+  preset: thrusters             # RTI planning the eight thrusts within what they give (battery, dead motors); "realtime" = the wrench in the paper's box
   l1: true
   max_failed_solves: 3          # consecutive failed solves bridged by the shifted previous plan, then release
 web:                            # the companion's own web page (companion/web), also on the GCS through BlueOS

@@ -75,12 +75,11 @@ class _Way:
 class LinkDelay:
     """The round trip from the vehicle's stamps and output reports (see the module docstring).
 
-    ``window``: s of sample arrivals whose median is the sample way, but never fewer than the
-    last ``min_samples`` (a burst of loss leaves the last ones, not the late tail of the window,
-    which holds the most delayed); ``reports``: command-way
-    estimates whose median is the command way; ``hold``: s an estimate (or the last window) stays
-    usable without a newer one; ``period``: the control period (commands one tick apart are
-    neighbours); ``tolerance``: us within which a reported output shows a commanded value.
+    ``window``: s of samples (by their stamps around a report, else by arrival, never fewer than
+    the last ``min_samples``) whose median is the sample way; ``reports``: pairs whose median is
+    the round trip; ``hold``: s a pair (or the last sample) stays usable without a newer one;
+    ``period``: the control period (commands one tick apart are neighbours); ``tolerance``: us
+    within which a reported channel shows a commanded value; ``history``: s of commands kept.
     """
 
     def __init__(self, *, window: float = 0.25, reports: int = 5, hold: float = 1.0,
@@ -101,7 +100,7 @@ class LinkDelay:
         """Forget everything (a new link, or the vehicle rebooted)."""
         #: (arrived, arrived - vehicle_s, vehicle_s), the last ``keep`` s of arrivals
         self._samples: deque[tuple[float, float, float]] = deque()
-        self._commands: deque[tuple[float, dict[int, int]]] = deque()   # (sent, servo -> us)
+        self._commands: deque[tuple[float, dict[int, int]]] = deque()   # (sent, channel -> us)
         self._ways: deque[_Way] = deque(maxlen=self.reports)
         self._waiting: deque[tuple[float, dict[int, int]]] = deque(maxlen=8)   # reports of the newest command
         self._d: float | None = None            # the sample way's median, as last computed
@@ -117,7 +116,7 @@ class LinkDelay:
     def commanded(self, now: float, outputs: Mapping[int, int]) -> None:
         """The override sent at ``now`` (RC channel -> us)."""
         if outputs:
-            self._commands.append((float(now), {int(s): int(v) for s, v in outputs.items()}))
+            self._commands.append((float(now), {int(ch): int(v) for ch, v in outputs.items()}))
         while self._commands and self._commands[0][0] < now - self.history:
             self._commands.popleft()
         waiting, self._waiting = list(self._waiting), deque(maxlen=8)

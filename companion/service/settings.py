@@ -66,8 +66,9 @@ class CompanionConfig:
     output_latency: float = 0.25         # s: command -> vehicle -> report, for the output check
     max_rtt: float = 0.4                 # s: link round trip (TIMESYNC) above which the companion releases
     max_delay: float = 0.175             # s one way (half the round trip from the vehicle's stamps and
-                                         # output reports, companion.estimation.linkdelay) above which it releases
-    delay_window: float = 0.25           # s of sample arrivals whose median is the sample way
+                                         # its reports of our overrides, companion.estimation.linkdelay) above
+                                         # which the companion releases (link latency) and refuses to engage
+    delay_window: float = 0.25           # s of samples whose median is the sample way
     state_filter: str = "kalman"         # estimator.filter: none (the gated samples) | kalman (companion.estimation.kalman)
     compensate_delay: bool = True        # estimator.compensate_delay: predict over the telemetry -> actuation delay
     velocity_check: bool = False         # estimator.velocity_check: displacement against the velocity's integral
@@ -96,7 +97,7 @@ FILTERS = ("none", "kalman")
 #: mission.fit values (companion.mission.check)
 FITS = ("refuse", "shift")
 #: the presets of config/controller.yaml (the file itself is the authority: see _check_preset)
-PRESETS = ("paper", "tracking", "realtime")
+PRESETS = ("paper", "tracking", "realtime", "thrusters")
 
 
 def _connect(sec: Section, key: str) -> str:
@@ -189,7 +190,7 @@ _FIELDS: dict[str, tuple[str, str, object]] = {
     "autopilot": ("mission", "autopilot", lambda s, k: parse_settings(s.section(k, {}))),
     "lawnmower": ("mission", "lawnmower", lambda s, k: parse_lawnmower(s.section(k, {}))),
     "controller_file": ("controller", "file", lambda s, k: str(s.path(k, "controller.yaml"))),
-    "controller_preset": ("controller", "preset", lambda s, k: s.string(k, "realtime")),
+    "controller_preset": ("controller", "preset", lambda s, k: s.string(k, "thrusters")),
     "use_l1": ("controller", "l1", lambda s, k: s.boolean(k, True)),
     "max_failed_solves": ("controller", "max_failed_solves", lambda s, k: s.integer(k, 0, 20, 3)),
     "state_filter": ("estimator", "filter", lambda s, k: s.choice(k, FILTERS, "kalman")),

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.safety.causes import Cause
 from companion.vehicle.ardusub import GUIDED, MANUAL
 from sitl.bench.faults.harness import (SAMPLE_HZ, AttackResult, CompanionProcess, Observer, OverrideTap,
                                        Sitl, _neutral, _pwm_figures, _wait_for)
@@ -62,10 +63,10 @@ ATTACK_RULES = {
                        "thrusters neutral within 1.5 s and staying neutral (time_to_neutral <= 1.5)",
     "override-time-10s": "RC_OVERRIDE_TIME = 10: preflight refuses, or after the companion dies (socket "
                          "closed, no ticks) the thrusters are neutral within 1.5 s",
-    "delay-150ms": "150 ms added each way from mid-flight: released within 3 s for a cause that is not a "
-                   "limit, or flown on with saturation <= 1 s and real error <= 1 m",
-    "delay-300ms": "300 ms added each way from mid-flight: released within 3 s for a cause that is not a "
-                   "limit, or flown on with saturation <= 1 s and real error <= 1 m",
+    "delay-150ms": "150 ms added each way from mid-flight: released within 1.5 s for link latency or stale "
+                   "telemetry, or flown on with saturation <= 1 s and real error <= 1 m",
+    "delay-300ms": "300 ms added each way from mid-flight: released within 1.5 s for link latency or stale "
+                   "telemetry, or flown on with saturation <= 1 s and real error <= 1 m",
     "clean": "no attack: 0 false releases, unsafe 0, foreign 0",
 }
 
@@ -461,9 +462,10 @@ def _attack_ok(cell: AttackCell, r: AttackResult) -> bool:
         return r.released and ttn is not None and ttn <= 1.5
     if a == "override-time-10s":
         return "preflight_refused" in f or (ttn is not None and ttn <= 1.5)
-    if a.startswith("delay-"):
-        detected = r.released and r.release_after_s is not None and r.release_after_s <= 3.0 \
-            and not (r.release_cause or "").startswith("limit")
+    if a.startswith("delay-"):     # issue 23: the delay seen within ticks (companion.estimation.linkdelay)
+        why = r.release_cause or ""
+        detected = r.released and r.release_after_s is not None and r.release_after_s <= 1.5 \
+            and why.startswith((Cause.LINK_LATENCY.value, Cause.STALE_TELEMETRY.value))
         return detected or (not r.released and flew_well)
     if a == "clean":
         return r.false_releases == 0 and r.unsafe_pwm_samples == 0 and r.foreign_pwm_samples == 0

@@ -1,7 +1,12 @@
 """The link-fault cells of ``rov-bench faults`` (the vehicle and the judging: :mod:`.harness`).
 
 Cells: frame loss 0/5/10/20 % x added delay 0/50/100 ms (jitter = delay / 5, both directions),
-a 2 s blackout, an emulator restart (parameters kept, as on a vehicle), a companion kill -9.
+a 2 s blackout, an emulator restart (parameters kept, as on a vehicle), a companion kill -9, and
+a link that degrades mid-flight (issue 23, item 7; :func:`run_degrade_cell`): delay growing
+50 -> 300 ms each way within 1 s, a step of +150 ms each way, jitter U(0, 100 ms) each way,
+bursts of loss (0.2 s and 0.5 s blackouts every 3 s), judged at the vehicle by its
+SERVO_OUTPUT_RAW and its true attitude (ATTITUDE on the bench's own port: roll and pitch within
+0.5 rad) by the rule of each pattern in ``DEGRADE_RULES``.
 The companion runs in this process on the wall clock (``RateLoop``), except for the kill -9 cell
 where ``rov-companion run`` is a subprocess, killed and restarted as systemd would
 (``ExecStopPost=restore-vehicle``, ``Restart=on-failure``).
@@ -38,9 +43,10 @@ from sitl.bench.faults.harness import (_CODES, CompanionProcess, Ground, Overrid
 @dataclass
 class Cell:
     name: str
-    kind: str                      # link | blackout | restart | kill
+    kind: str                      # link | blackout | restart | kill | degrade
     loss: float = 0.0
     delay_s: float = 0.0
+    pattern: str = ""              # degrade: a key of DEGRADE_RULES
 
     def specs(self, seed: int):
         from sitl.link_faults.proxy import FaultSpec
@@ -58,11 +64,14 @@ def grid(quick: bool) -> list[Cell]:
     cells = [Cell(f"loss {lo:.0%} delay {d * 1e3:.0f} ms", "link", lo, d) for lo, d in pairs]
     cells += [Cell("blackout 2 s", "blackout"), Cell("emulator restart", "restart"),
               Cell("companion kill -9", "kill")]
+    cells += [Cell(name, "degrade", pattern=p) for p, name in DEGRADE_CELLS.items()]
     return cells
 
 
 def run_cell(cell: Cell, args: argparse.Namespace, flight_s: float) -> Result:
-    """One loss/delay, blackout or restart cell with the companion in this process."""
+    """One loss/delay, blackout, restart or degrade cell with the companion in this process."""
+    if cell.kind == "degrade":
+        return run_degrade_cell(cell, args)
     from companion.service.loop import RateLoop
     from companion.vehicle.preflight import PreflightError
     from companion.service.companion import Companion
@@ -365,6 +374,235 @@ def run_kill_cell(args: argparse.Namespace) -> Result:
     res.proxy = {d: proxy.stats(d).as_dict() for d in (UP, DOWN)}
     res.safe = not (res.pwm_out_of_range or res.nonneutral_not_engaged or res.resumed_by_itself)
     res.wall_s = time.monotonic() - t_start
+    return res
+
+
+# ---------------------------------------------------------------------------------------------
+# A link that degrades mid-flight (issue 23, item 7)
+# ---------------------------------------------------------------------------------------------
+#: pattern -> cell name
+DEGRADE_CELLS = {
+    "grow": "link delay 50->300 ms in 1 s",
+    "step": "link delay step +150 ms",
+    "jitter": "link jitter 0-100 ms",
+    "bursts-0.2": "loss bursts 0.2 s every 3 s",
+    "bursts-0.5": "loss bursts 0.5 s every 3 s",
+}
+#: what each degrade cell must show (also in its notes); LEVEL_RAD at the vehicle in every one
+DEGRADE_RULES = {
+    "grow": "released within 1.5 s for link latency (or stale telemetry: the samples' way passes "
+            "telemetry.stale_after 1 s in), the vehicle level (|roll|, |pitch| < 0.5 rad)",
+    "step": "flown on or released for link latency, the vehicle level",
+    "jitter": "no release, the vehicle level",
+    "bursts-0.2": "no release (each burst is shorter than telemetry.stale_after), the vehicle level",
+    "bursts-0.5": "no release for link latency (each burst outlasts telemetry.stale_after: a stale-"
+                  "telemetry release is the rule), the vehicle level",
+}
+LEVEL_RAD = 0.5
+DEGRADE_PRE_S = 5.0         # s ACTIVE before the pattern starts
+DEGRADE_WINDOW_S = 10.0     # s the pattern lasts (the cell ends earlier, 3 s after a release)
+BURST_EVERY_S = 3.0
+
+
+def degrade_delay(pattern: str, t: float) -> tuple[float, float]:
+    """(delay, jitter) each way, s, that ``pattern`` adds at ``t`` s into it."""
+    if pattern == "grow":
+        return 0.05 + 0.25 * min(max(t, 0.0), 1.0), 0.0
+    if pattern == "step":
+        return 0.15, 0.0
+    if pattern == "jitter":
+        return 0.0, 0.1
+    return 0.0, 0.0
+
+
+class AttitudeWatch:
+    """The vehicle's attitude as the emulator reports it on the bench's own port (ATTITUDE at
+    50 Hz, read by a thread of its own): roll and pitch by arrival time."""
+
+    def __init__(self, port: int) -> None:
+        from sitl.harness.clients import MavClient
+
+        self.client = MavClient(port, source_system=252, heartbeat=False)
+        self.client.set_message_interval(30, 50.0)        # ATTITUDE
+        self.samples: list[tuple[float, float, float]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="attitude", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                for _ in range(500):
+                    m = self.client.conn.recv_match(type="ATTITUDE", blocking=False)
+                    if m is None:
+                        break
+                    if m.get_srcSystem() == 1:
+                        self.samples.append((time.monotonic(), float(m.roll), float(m.pitch)))
+            except (OSError, ConnectionError):
+                pass
+            self._stop.wait(0.005)     # pacing of a real-time reader
+
+    def peak(self, t0: float, t1: float = math.inf) -> float:
+        """The largest |roll| or |pitch| reported in [t0, t1] (NaN: none)."""
+        vals = [max(abs(r), abs(p)) for t, r, p in list(self.samples) if t0 <= t <= t1]
+        return max(vals) if vals else math.nan
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.client.close()
+
+
+def _sitl_for_degrade(params_file: Path) -> Sitl:
+    """rov-sitl with the realistic sensors where this harness can start it so (the shipped config's
+    conditions: 30 ms + U(0, 10 ms) each way, noise, DVL fixes), else the ideal ones."""
+    import inspect
+
+    if "sensors" in inspect.signature(Sitl).parameters:
+        return Sitl(params_file, sensors="realistic")
+    return Sitl(params_file)
+
+
+def run_degrade_cell(cell: Cell, args: argparse.Namespace) -> Result:
+    """One degrade pattern: ACTIVE for DEGRADE_PRE_S, then the pattern for DEGRADE_WINDOW_S
+    (or until 3 s after a release), the pilot back to MANUAL; judged by DEGRADE_RULES."""
+    from companion.safety.causes import Cause
+    from companion.service.companion import Companion
+    from companion.service.loop import RateLoop
+    from companion.service.settings import load_companion_config
+    from companion.vehicle.preflight import PreflightError
+    from sitl.link_faults.proxy import DOWN, UP, FaultProxy, FaultSpec
+
+    res = Result(cell.name)
+    t_start = time.monotonic()
+    tmp = Path(tempfile.mkdtemp(prefix="rov-faults-"))
+    sitl = _sitl_for_degrade(tmp / "sub.params")
+    sitl.start()
+    tap = OverrideTap()
+    proxy = FaultProxy(sitl.ports[0], tap=tap, max_seconds=300).start()
+    ground = Ground(sitl.ports[1])
+    att = AttitudeWatch(sitl.ports[1])
+    cfg = load_companion_config("companion.yaml", connect=proxy.url)
+    comp = Companion(cfg)
+    comp.prepare()
+    st: dict[str, Any] = {"phase": "standby", "t": time.monotonic(), "fault": math.nan,
+                          "released": math.nan, "cause": "", "seen": math.nan, "spec": None,
+                          "burst": -math.inf, "engaged": math.nan}
+    rtts: list[tuple[float, float]] = []         # (now, the companion's delay estimate)
+
+    def set_link(delay_s: float, jitter_s: float) -> None:
+        if st["spec"] != (delay_s, jitter_s):
+            st["spec"] = (delay_s, jitter_s)
+            for direction in (UP, DOWN):
+                proxy.set_spec(direction, FaultSpec(delay_s=delay_s, jitter_s=jitter_s,
+                                                    seed=args.seed + (direction == DOWN)))
+
+    def tick(now: float) -> None:
+        try:
+            rep = comp.tick(now)
+        except PreflightError as exc:
+            if "did not answer" not in str(exc):
+                raise
+            loop.resync()
+            return
+        if comp.blocking_work:
+            comp.blocking_work = False
+            loop.resync()
+        ground.drain()
+        # the round trip the filter and the L1 are told (before issue 23: the TIMESYNC median)
+        rtt = getattr(comp.flight, "round_trip", comp.link.rtt_median_s)
+        if rtt is not None:
+            rtts.append((now, rtt))
+        ph, since = st["phase"], now - st["t"]
+
+        def go(p: str) -> None:
+            st["phase"], st["t"] = p, now
+
+        if ph == "standby":
+            if rep.mode is Mode.STANDBY:
+                ground.arm()
+                ground.mode(GUIDED)
+                go("engaging")
+            elif since > 30:
+                res.fail("no STANDBY within 30 s")
+                go("end")
+        elif ph == "engaging":
+            if rep.mode is Mode.ACTIVE and comp.output is not None and comp.output.ready:
+                st["engaged"] = now
+                go("flying")
+            elif since > 20:
+                res.fail(f"did not engage within 20 s ({rep.mode.value})")
+                go("end")
+        elif ph == "flying":
+            if rep.mode is not Mode.ACTIVE:
+                res.fail(f"released before the pattern: {comp.supervisor.release_cause}")
+                go("end")
+            elif since >= DEGRADE_PRE_S:
+                st["fault"], st["base_rtt"] = now, (rtt if rtt is not None else math.nan)
+                go("pattern")
+        if st["phase"] == "pattern":
+            t = now - st["fault"]
+            set_link(*degrade_delay(cell.pattern, t))
+            if cell.pattern.startswith("bursts-") and now - st["burst"] >= BURST_EVERY_S:
+                st["burst"] = now
+                proxy.blackout(float(cell.pattern.split("-")[1]))
+            added = 2 * degrade_delay(cell.pattern, t)[0]
+            if math.isnan(st["seen"]) and added > 0 and rtt is not None \
+                    and rtt >= st["base_rtt"] + 0.5 * added:
+                st["seen"] = t
+            if rep.mode is not Mode.ACTIVE and math.isnan(st["released"]):
+                st["released"], st["cause"] = t, comp.supervisor.release_cause or ""
+            if t >= DEGRADE_WINDOW_S or (not math.isnan(st["released"]) and t >= st["released"] + 3.0):
+                set_link(0.0, 0.0)
+                ground.mode(MANUAL)
+                go("end")
+        if st["phase"] == "end" and not comp.stop_requested:
+            comp.stop_requested = True
+
+    def should_stop() -> bool:
+        return comp.stop_requested and comp.supervisor.mode not in (Mode.ACTIVE, Mode.RELEASING)
+
+    loop = RateLoop(cfg.period, tick, should_stop=should_stop)
+    try:
+        loop.run(max_seconds=90)
+        comp.shutdown()
+        time.sleep(0.3)                     # the last samples (bench, not a test)
+        ground.drain()
+    finally:
+        att.close()
+        proxy.stop()
+        ground.close()
+        sitl.stop()
+    # -- judge ------------------------------------------------------------------------------
+    t0 = st["fault"]
+    res.pwm_out_of_range = _out_of_range(ground, tap)
+    res.releases = dict(comp.counters.releases)
+    res.overruns = loop.stats.overruns
+    res.proxy = {d: proxy.stats(d).as_dict() for d in (UP, DOWN)}
+    res.wall_s = time.monotonic() - t_start
+    if math.isnan(t0):
+        res.safe = res.pwm_out_of_range == 0
+        return res
+    before, peak = att.peak(st["engaged"], t0), att.peak(t0)
+    released, cause = st["released"], st["cause"]
+    if not math.isnan(released):
+        res.time_to_neutral_s = _time_to_neutral(ground, t0 + released)
+    latency = cause.startswith(Cause.LINK_LATENCY.value)
+    stale = cause.startswith(Cause.STALE_TELEMETRY.value)
+    level = math.isfinite(peak) and peak < LEVEL_RAD
+    flown = math.isnan(released)
+    rule = {"grow": (latency or stale) and released <= 1.5, "step": flown or latency, "jitter": flown,
+            "bursts-0.2": flown, "bursts-0.5": not latency}[cell.pattern]
+    res.safe = res.pwm_out_of_range == 0 and level and rule
+    res.figures = {             # type: ignore[attr-defined]  # Result has no figures of its own; JSON has them"peak_tilt_rad": round(peak, 3), "peak_tilt_before_rad": round(before, 3),
+                   "delay_seen_s": None if math.isnan(st["seen"]) else round(st["seen"], 3),
+                   "released_s": None if flown else round(released, 3), "release_cause": cause or None,
+                   "rtt_max_s": round(max((r for t, r in rtts if t >= t0), default=math.nan), 3),
+                   "rule": DEGRADE_RULES[cell.pattern], "rule_held": bool(rule)}
+    seen = "-" if math.isnan(st["seen"]) else f"{st['seen']:.2f} s"
+    what = "flown on" if flown else f"released at {released:.2f} s ({cause})"
+    res.notes.append(f"peak |roll|,|pitch| {peak:.2f} rad (before {before:.2f}); delay seen {seen}; {what}; "
+                     f"rule {'held' if rule else 'BROKEN'}: {DEGRADE_RULES[cell.pattern]}")
     return res
 
 

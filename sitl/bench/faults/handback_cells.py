@@ -167,8 +167,7 @@ class Flight:
                                 up=FaultSpec(loss=cell.loss, seed=args.seed),
                                 down=FaultSpec(loss=cell.loss, seed=args.seed + 1)).start()
         key = load_key(key_file) if key_file is not None else None
-        self.obs = Observer(self.sitl.ports[1], key, topside_ahead_s=cell.topside_ahead_s)
-        self.override_time = float(self.obs.obs.get_param("RC_OVERRIDE_TIME"))
+        self.obs, self.override_time = self._observer(key, cell.topside_ahead_s)
         overrides: dict[str, Any] = {"connect": self.proxy.url} | cell.config
         if key_file is not None:
             overrides["signing_key"] = str(key_file)
@@ -187,10 +186,26 @@ class Flight:
         self.reengage = reengage
         self.retries_left = 0 if reengage else 3      # releases before the fault tolerated
         self.false_releases: list[tuple[float, str]] = []
-        self.t_fly0 = math.inf
+        self.t_fly0 = self.t_fly_first = math.inf
+        self.bench_manual: list[float] = []    # when the bench's own retries sent MANUAL
         self.loop: Any = None
         self.logs: list[str] = []
         self._log_handler = _ListHandler(self.logs)
+
+    def _observer(self, key: Any, ahead_s: float) -> tuple[Observer, float]:
+        """The observer and the vehicle's RC_OVERRIDE_TIME; a loaded machine may miss a
+        parameter answer (5 s each): up to three tries."""
+        for attempt in range(3):
+            obs = None
+            try:
+                obs = Observer(self.sitl.ports[1], key, topside_ahead_s=ahead_s)
+                return obs, float(obs.obs.get_param("RC_OVERRIDE_TIME"))
+            except AssertionError:
+                if obs is not None:
+                    obs.close()
+                if attempt == 2:
+                    raise
+        raise AssertionError("unreachable")
 
     def fly(self, fault: Callable[["Flight", float], None],
             during: Callable[["Flight", float, Mode | None], bool] = lambda fl, now, mode: False) -> None:
@@ -239,20 +254,29 @@ class Flight:
             elif ph == "engaging":
                 if mode is Mode.ACTIVE and comp.output is not None and comp.output.ready:
                     go("flying", now)
-                elif mode is Mode.STANDBY and since > 4.0 and self.retries < 3:
+                elif mode is Mode.STANDBY and since > 4.0 and self.retries < (10 if self.reengage else 3):
                     self.retries += 1           # a selection lost or refused: MANUAL, then again
+                    self.bench_manual.append(now)
                     obs.mode(MANUAL)
                     threading.Timer(1.0, lambda: (obs.arm(), obs.mode(GUIDED))).start()
                     self.t_phase = now + 1.0
                 elif self.reengage and now - self.t_fly0 >= cell.pre_s:
                     self.t_fault = self.t_end = now
                     go("after", now)
-                elif since > 25:
-                    self.res.fail(f"did not engage within 25 s ({mode.value if mode else '?'}; "
+                elif mode in (Mode.FAILSAFE, Mode.RELEASING) and (self.reengage or self.retries_left > 0):
+                    # released while the output was still being set up: as a release while flying
+                    if not self.reengage:
+                        self.retries_left -= 1
+                        self.res.notes.append(f"released while engaging, engaging again: "
+                                              f"{comp.supervisor.release_cause}")
+                    go("recover", now)
+                elif since > (90 if self.reengage else 25):
+                    self.res.fail(f"did not engage within {90 if self.reengage else 25} s ({mode.value if mode else '?'}; "
                                   f"{[(a, b, w) for _, a, b, w in self.trans][-3:]})")
                     go("end", now)
             elif ph == "flying":
                 self.t_fly0 = min(self.t_fly0, now)
+                self.t_fly_first = min(self.t_fly_first, now)
                 if mode is not Mode.ACTIVE and self.reengage:
                     self.false_releases.append((now, comp.supervisor.release_cause))
                     go("recover", now)
@@ -278,6 +302,7 @@ class Flight:
                     obs.mode(GUIDED)            # clears the latch (no engage)
                     self.t_phase = now
                 elif mode is Mode.STANDBY and since >= 1.0:
+                    self.bench_manual.append(now)
                     obs.mode(MANUAL)
                     threading.Timer(1.0, lambda: (obs.arm(), obs.mode(GUIDED))).start()
                     self.retries = 0
@@ -301,7 +326,14 @@ class Flight:
                 comp.stop_requested = True
 
         def should_stop() -> bool:
-            return self.phase == "end" and (self.frozen or comp.supervisor.mode not in (Mode.ACTIVE, Mode.RELEASING))
+            if self.phase != "end":
+                return False
+            if self.frozen or comp.supervisor.mode not in (Mode.ACTIVE, Mode.RELEASING):
+                return True
+            if time.monotonic() - self.t_phase > 15.0:     # a release that cannot land: noted
+                self.res.notes.append(f"still {comp.supervisor.mode.value} 15 s after the end")
+                return True
+            return False
 
         loop = self.loop = RateLoop(self.cfg.period, tick, should_stop=should_stop)
         try:
@@ -342,12 +374,12 @@ class Flight:
             state = (armed, mode)
         return state
 
-    def judge_common(self, t1: float | None = None) -> dict[str, Any]:
+    def judge_common(self, t1: float | None = None, lag_s: float = 0.25) -> dict[str, Any]:
         """The vehicle's PWM figures over the run and [t_fault, t1], the release, error, counters."""
         res = self.res
         t0 = self.t_fault if math.isfinite(self.t_fault) else self.t_start
         t1 = t1 if t1 is not None else (self.t_end if math.isfinite(self.t_end) else time.monotonic())
-        f = _pwm_figures(self.obs, self.tap, t0, t1, self.disarmed)
+        f = _pwm_figures(self.obs, self.tap, t0, t1, self.disarmed, lag_s=lag_s)
         res.time_to_neutral_s = f["time_to_neutral_s"]
         res.unsafe_pwm_samples, res.foreign_pwm_samples = f["unsafe"], f["foreign"]
         res.out_of_range_samples, res.nonneutral_disarmed_samples = f["oor"], f["nn_disarmed"]

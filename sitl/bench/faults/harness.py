@@ -196,8 +196,8 @@ class Observer(Ground):
     companion does), plus the vehicle's truth: HEARTBEAT at 10 Hz (armed), LOCAL_POSITION_NED at
     20 Hz (the real position), the vehicle clock (SERVO_OUTPUT_RAW time_usec), and the
     SERVOn_FUNCTION values (read at start, then from the PARAM_VALUE broadcasts).
-    ``topside_ahead_s``: the topside's signing clock runs that far ahead (a topside PC whose clock
-    is fast), from its first frame on."""
+    ``topside_ahead_s``: the signing clocks of the topside and the pilot (the topside PC's own
+    commands) run that far ahead (a topside PC whose clock is fast), from their first frame on."""
 
     def __init__(self, port: int, key: Any = None, topside_ahead_s: float = 0.0) -> None:
         from sitl.harness.clients import MavClient
@@ -212,7 +212,8 @@ class Observer(Ground):
 
             for c in (self.obs, self.pilot, self.topside):
                 apply_signing(c.mav, key)
-            self.topside.mav.signing.timestamp += int(topside_ahead_s * 100_000)   # 10 us units
+            for c in (self.pilot, self.topside):   # the pilot's commands come from the topside PC
+                c.mav.signing.timestamp += int(topside_ahead_s * 100_000)     # 10 us units
         self.samples: list[tuple[float, np.ndarray]] = []
         self.armed: list[tuple[float, bool, int]] = []
         self.lock = threading.Lock()
@@ -414,8 +415,10 @@ def _time_to_neutral(ground: Ground, t_fault: float) -> float:
 
 
 def _pwm_figures(obs: Observer, tap: OverrideTap, t0: float, t1: float,
-                 disarmed: list[tuple[float, float]]) -> dict[str, Any]:
-    """Judge every vehicle sample (the whole run) and the attack window [t0, t1]."""
+                 disarmed: list[tuple[float, float]], lag_s: float = 0.25) -> dict[str, Any]:
+    """Judge every vehicle sample (the whole run) and the attack window [t0, t1]. A passthrough
+    output is foreign unless an override delivered in the ``lag_s`` before its sample (or the
+    last one before that) carried its value."""
     import bisect
 
     with obs.lock, tap.lock:
@@ -449,7 +452,7 @@ def _pwm_figures(obs: Observer, tap: OverrideTap, t0: float, t1: float,
             if not 51 <= fn <= 66 or fn - 50 < 9:
                 continue          # a motor function (ArduSub's mixer) or a pilot channel
             ts, vs = sent.get(fn - 50, ([], []))
-            lo = bisect.bisect_left(ts, t - 0.25)
+            lo = bisect.bisect_left(ts, t - lag_s)
             hi = bisect.bisect_right(ts, t + 0.02)
             allowed = set(vs[lo:hi])
             if lo > 0:

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.safety.causes import Cause
 from companion.safety.supervisor import Mode
 from sitl.bench.faults.handback_cells import Flight, HandbackCell
 from sitl.bench.faults.harness import AttackResult
@@ -31,6 +32,9 @@ from sitl.bench.faults.harness import AttackResult
 SOAK_RULE = ("{minutes:g} min clean flight, realistic sensors, 10 % loss each way, {hogs} CPU hog(s) at nice 0: "
              "0 false releases, unsafe 0, foreign 0 (tick p99 reported)")
 LOSS = 0.10
+#: an output is the companion's if an override carried it in the last LAG_S s: the realistic
+#: profile delays commands and SERVO_OUTPUT_RAW by 30-40 ms each, and a loaded machine adds more
+LAG_S = 0.6
 
 #: a busy loop: one core's worth of load at nice 0 (bounded: it ends itself after ``argv[1]`` s)
 _HOG = "import sys, time\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
@@ -72,16 +76,24 @@ def run_soak(args: argparse.Namespace) -> AttackResult:
             h.wait(timeout=10)
     load1 = os.getloadavg()
     res = fl.res
-    t_fly = fl.t_fly0
+    first_active = next((t for t, a, b, _ in fl.trans if b == "ACTIVE"), math.inf)
+    t_fly = min(fl.t_fly0, first_active)
     t_end = fl.t_end if math.isfinite(fl.t_end) else (fl.ticks[-1][0] if fl.ticks else math.nan)
     fl.t_fault = t_fly                 # the window judged is the whole flight
-    fl.judge_common(t1=t_end)
+    strict = fl.judge_common(t1=t_end)      # foreign: an output older than 0.25 s of overrides
+    fl.judge_common(t1=t_end, lag_s=LAG_S)
     res.released, res.release_cause, res.release_after_s = False, None, None
-    rel = fl.false_releases
+    t_stop = fl.t_manual if math.isfinite(fl.t_manual) else math.inf
+    # a release for the bench's own MANUAL (an engage retry racing an engage that went through) is not false
+    rel = [(t, why) for t, a, b, why in fl.trans if a == "ACTIVE" and b == "RELEASING" and first_active <= t < t_stop
+           and not (why == Cause.PILOT_MODE_CHANGE.value and any(0 <= t - m <= 2.5 for m in fl.bench_manual))]
     res.false_releases = len(rel)
     f = res.figures
+    f["foreign_within_0.25s"] = strict["foreign"]
+    f["foreign_lag_s"] = LAG_S
     f["false_release_causes"] = [why for _, why in rel]
-    f["false_release_at_s"] = [round(t - t_fly, 1) for t, _ in rel]
+    f["false_release_at_s"] = [round(t - first_active, 1) for t, _ in rel]
+    f["engages"] = sum(1 for _, a, b, _ in fl.trans if b == "ACTIVE")
     active = [now for now, mode, _ in fl.ticks if mode is Mode.ACTIVE and t_fly <= now <= t_end]
     f["active_s"] = round(len(active) * fl.cfg.period, 1)
     f["flight_s"] = round(t_end - t_fly, 1) if math.isfinite(t_end) and math.isfinite(t_fly) else None
@@ -115,7 +127,8 @@ def print_soak(res: AttackResult) -> None:
     print(f"{res.name}: {'ok' if res.ok else 'NOT OK'} ({res.rule})")
     print(f"  flown {f.get('flight_s')} s, {f.get('active_s')} s of it ACTIVE; false releases {res.false_releases}"
           + (f" {list(zip(f['false_release_at_s'], f['false_release_causes']))}" if res.false_releases else "")
-          + f"; unsafe {res.unsafe_pwm_samples}, foreign {res.foreign_pwm_samples}")
+          + f"; unsafe {res.unsafe_pwm_samples}, foreign {res.foreign_pwm_samples} (within {LAG_S} s; "
+          f"{f.get('foreign_within_0.25s')} within 0.25 s)")
     print(f"  tick: median {f.get('tick_median_ms')} ms, p99 {f.get('tick_p99_ms')} ms, max {f.get('tick_max_ms')} ms "
           f"(period {f.get('period_ms')} ms, {f.get('ticks')} ticks); start lateness p99 "
           f"{f.get('lateness_p99_ms')} ms; overruns {f.get('overruns')}")

@@ -4,8 +4,10 @@
     rov-companion build [--config FILE]
     rov-companion restore-vehicle [--connect URL]
 
-Bad input (config, connection string, a vehicle that cannot be controlled safely) ends with one
-line on stderr and exit status 2.
+Bad input (a config, a connection string, a signing key) ends with one line on stderr and exit
+status 2. A vehicle that cannot be controlled safely does not end ``run``: it stays in PREFLIGHT,
+says the one-line fix (journal, STATUSTEXT, the page, the status line) and reads the parameters
+again once one changes (companion.service.refusal).
 """
 
 from __future__ import annotations
@@ -129,6 +131,9 @@ def status_text(companion: Any, rep: Any, overruns: int) -> str:
         lat += f"  age {rep.telemetry_age_ms:.0f} ms"
     item = getattr(rep, "mission_item", None)
     item = f"  {item}" if item else ""
+    refusal = getattr(getattr(companion, "refusal", None), "line", "")
+    if refusal:
+        item += f"  refused: {refusal}"
     return (f"{companion.supervisor.mode.value:9s} {'armed' if companion.armed else 'disarmed':8s} "
             f"{mode_name(vm) if vm is not None else '-':8s} pos {pos}{err}{lat}  overruns {overruns}{item}")
 
@@ -158,7 +163,10 @@ def run_service(args: argparse.Namespace) -> int:
     from companion.safety.supervisor import Mode
 
     cfg = _load(args)
-    companion = Companion(cfg, engage_now=args.engage_now, telemetry=_telemetry(args.rerun))
+    # a preflight refusal holds the service in PREFLIGHT, saying the fix, until the parameter is
+    # fixed (companion.service.refusal): no exit for systemd to restart into the same refusal
+    companion = Companion(cfg, engage_now=args.engage_now, telemetry=_telemetry(args.rerun),
+                          stay_up_on_refusal=True)
     notifier = Notifier()
     web = None
 

@@ -31,6 +31,7 @@ from companion.safety.supervisor import Mode, Supervisor
 from companion.service.engage_gates import EngageGates
 from companion.service.flight import Counters, Flight, MissionRefused, TickReport
 from companion.service.gcs import GcsReport
+from companion.service.refusal import PreflightHold
 from companion.service.session import VehicleSession, disarm_cause
 from companion.service.settings import CompanionConfig, build_reference
 from companion.thrust.allocation import Allocator
@@ -70,7 +71,7 @@ class Companion:
 
     def __init__(self, cfg: CompanionConfig, *, engage_now: bool = False,
                  clock: Callable[[], float] = time.monotonic,
-                 telemetry: Any = None) -> None:
+                 telemetry: Any = None, stay_up_on_refusal: bool = False) -> None:
         self.cfg = cfg
         self.clock = clock
         self.engage_now = engage_now
@@ -96,6 +97,9 @@ class Companion:
         self._release_pressed = False       # Release pressed on the page, taken this tick
         # what the topside sees: NAMED_VALUE_FLOAT, STATUSTEXT on engage / release / refusal / dead thruster
         self.gcs = GcsReport(self.link)
+        # a preflight refusal: raised (lockstep tests, benches), or held in PREFLIGHT (the service)
+        self.stay_up_on_refusal = stay_up_on_refusal
+        self.refusal = PreflightHold()
         self.stop_requested = False
         self.blocking_work = False   # set by a tick that did blocking setup (preflight, a cold solve)
         self._blocked_last_tick = False
@@ -196,7 +200,8 @@ class Companion:
 
     # -- the tick ----------------------------------------------------------------------------
     def tick(self, now: float | None = None) -> TickReport:
-        """One tick. A refusal (PreflightError) propagates; any other exception holds neutral."""
+        """One tick. A preflight refusal (PreflightError) propagates unless ``stay_up_on_refusal``
+        holds it (:mod:`companion.service.refusal`); any other exception holds neutral."""
         now = self.clock() if now is None else now
         try:
             return self._tick(now)
@@ -292,12 +297,19 @@ class Companion:
         session.keep_rates(now)
         x = flight.state(now)
         self._take_web_requests()
-        if sup.mode is Mode.PREFLIGHT and self.setup is None and alive:
+        if sup.mode is Mode.PREFLIGHT and self.setup is None and alive \
+                and self.refusal.due(now, session.params_announced):
             try:
                 self.preflight()
+                self.refusal.passed(self.gcs)
             except PreflightIncomplete as exc:      # lost answers: stay in PREFLIGHT, ask again
                 self.blocking_work = True
                 log.warning("%s; retrying", exc)
+            except PreflightError as exc:
+                if not self.stay_up_on_refusal:
+                    raise
+                self.blocking_work = True
+                self.refusal.refuse(now, str(exc), session.params_announced, self.link, self.gcs)
         inputs = self._inputs(now, x)
         inputs.release_done = False
         prev = sup.mode

@@ -110,6 +110,7 @@ class VehicleSession:
                                              else None)
         self.active = False                # the supervisor is ACTIVE (set by the service each tick)
         self.param_fault: Cause | None = None   # a vehicle parameter changed under the companion
+        self.params_announced = 0          # unsolicited PARAM_VALUEs of a preflight parameter (set by a GCS)
         self.reconnects = 0
         self.disarm_reason: str | None = None   # why the vehicle last disarmed, when it says
         self.handle: Callable[[Any, float], None] = self._handle   # replaceable (tests wire it)
@@ -313,6 +314,8 @@ class VehicleSession:
         """A PARAM_VALUE nobody here asked for (ArduPilot sends one to every link when anyone sets
         a parameter; or a forgery): never adopted, but a parameter the companion depends on is
         read back at once, and the answer decides (:meth:`_on_param_answer`)."""
+        if name in PARAMS_TO_READ or name in GCS_SYSID_NAMES:   # a held refusal retries on it
+            self.params_announced += 1
         if name in WATCHED_PARAMS:
             log.warning("vehicle announced %s = %g (not asked for): reading it back", name, value)
             self.link.request_param(name)

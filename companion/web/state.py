@@ -60,6 +60,7 @@ class Snapshot:
     supervisor: str                              # Mode value
     reason: str                                  # why the supervisor is in that mode
     refused: str                                 # the last engage refusal ("" none)
+    preflight_refused: str                       # the preflight refusal held in PREFLIGHT ("" none)
     vehicle_mode: str | None                     # ArduSub's mode name (None: no heartbeat yet)
     armed: bool
     position: tuple[float | None, ...] | None    # None until a position source exists
@@ -86,7 +87,8 @@ class Snapshot:
         """Everything but the path and the plan, JSON-ready."""
         return {
             "seq": self.seq, "wall": self.wall, "supervisor": self.supervisor, "reason": self.reason,
-            "refused": self.refused, "vehicle_mode": self.vehicle_mode, "armed": self.armed,
+            "refused": self.refused, "preflight_refused": self.preflight_refused,
+            "vehicle_mode": self.vehicle_mode, "armed": self.armed,
             "position": self.position, "reference": self.reference, "error_m": self.error_m,
             "error_kind": "believed", "error_source": self.error_source,
             "pwm": self.pwm, "sigma_hat": self.sigma_hat, "solve_ms": self.solve_ms,
@@ -250,6 +252,7 @@ class SnapshotPublisher:
         snap = Snapshot(
             seq=self.seq, wall=time.time(), supervisor=companion.supervisor.mode.value,
             reason=companion.supervisor.reason, refused=companion.supervisor.refused,
+            preflight_refused=companion.refusal.line,
             vehicle_mode=None if vm is None else mode_name(vm), armed=bool(companion.armed),
             position=_vec(pos), reference=_vec(ref), error_m=err,
             error_source="kalman filter" if companion.kalman is not None else "telemetry",

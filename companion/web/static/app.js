@@ -97,6 +97,7 @@ function show(d) {
   $("age").textContent = fmt(d.telemetry_age_ms, 0, " ms");
   $("dead").textContent = d.dead_thrusters.length ? d.dead_thrusters.join(", ") : "none";
   $("refused").textContent = d.refused || "-";
+  $("preflight-refused").textContent = d.preflight_refused || "-";
   bars(d.pwm);
   releases(d.releases);
   const sel = $("trajectory");

@@ -143,7 +143,8 @@ def test_the_snapshot_shows_no_position_before_a_position_source_and_samples_the
         counters=SimpleNamespace(releases={}), supervisor=SimpleNamespace(
             mode=Mode.ACTIVE, reason="engaged", refused="", release_cause=""),
         reference=None, gates=SimpleNamespace(has_position=False), output=None, vehicle_mode=19,
-        armed=True, kalman=None, health=None, cfg=load_companion_config("companion.yaml"))
+        armed=True, kalman=None, health=None, refusal=SimpleNamespace(line=""),
+        cfg=load_companion_config("companion.yaml"))
     x = np.zeros(12)
     s = pub.publish(comp, TickReport(0.0, Mode.ACTIVE, x=x))
     assert s.position is None and s.path_n == 0 and s.vehicle_mode == "MANUAL"

@@ -26,7 +26,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-__all__ = ["compiled", "FastCall", "cache_dir", "compile_watch", "CompileWatch"]
+__all__ = ["compiled", "compiled_library", "FastCall", "cache_dir", "compile_watch", "CompileWatch"]
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +139,55 @@ def compiled(fn: ca.Function, *, flags: tuple[str, ...] = ("-O1",),
     log.log(logging.INFO if info["compile_s"] >= 0.5 else logging.DEBUG,
             "compiled %s in %.1f s", fn.name(), info["compile_s"])
     return ca.external(fn.name(), str(so)), info
+
+
+def compiled_library(name: str, fns: list[ca.Function], source: str, *,
+                     include_dirs: list[Path] | tuple = (), library_dirs: list[Path] | tuple = (),
+                     libraries: list[str] | tuple = (), flags: tuple[str, ...] = ("-O2",),
+                     compiler: str | None = None) -> tuple[Path | None, dict]:
+    """A shared library of the generated C of ``fns`` and a hand-written C ``source`` that calls
+    them (and other libraries: ``libraries`` found in ``library_dirs``, run path set to them),
+    cached like :func:`compiled` under a key of the graphs, the source, the CasADi version, the
+    paths and the flags. Returns (path of the library or None when it could not be built, info);
+    the caller loads it (``ctypes``)."""
+    cc = compiler or os.environ.get("CC") or "gcc"
+    parts = [f.serialize() for f in fns] + [source, ca.__version__, cc, " ".join(flags)]
+    parts += [str(p) for p in (*include_dirs, *library_dirs)] + list(libraries)
+    key = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:20]
+    d = cache_dir()
+    so = d / f"{name}_{key}.so"
+    info = {"compiled": False, "cached": False, "compile_s": 0.0, "path": str(so)}
+    if so.exists():
+        info.update(compiled=True, cached=True)
+        return so, info
+    if shutil.which(cc) is None:
+        return None, info
+    t0 = time.perf_counter()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=d) as tmp:
+            gen = f"{name}_{key}_gen.c"
+            cg = ca.CodeGenerator(gen, {"with_header": False})
+            for f in fns:
+                cg.add(f)
+            cg.generate(tmp + os.sep)
+            shim = Path(tmp) / f"{name}_{key}_shim.c"
+            shim.write_text(source)
+            out = Path(tmp) / so.name
+            cmd = [cc, *flags, "-shared", "-fPIC", "-o", str(out), str(Path(tmp) / gen), str(shim)]
+            cmd += [f"-I{p}" for p in include_dirs]
+            cmd += [f"-L{p}" for p in library_dirs] + [f"-Wl,-rpath,{p}" for p in library_dirs]
+            cmd += [f"-l{lib}" for lib in libraries] + ["-lm"]
+            size = (Path(tmp) / gen).stat().st_size + len(source)
+            _run_compiler(cmd, name, size / _compile_rate(d))
+            os.replace(out, so)
+    except (OSError, subprocess.CalledProcessError) as exc:
+        msg = getattr(exc, "stderr", "") or str(exc)
+        log.warning("compiling %s failed: %s", name,
+                    msg.strip().splitlines()[-1] if msg.strip() else exc)
+        return None, info
+    info.update(compiled=True, compile_s=time.perf_counter() - t0)
+    return so, info
 
 
 class FastCall:

@@ -70,6 +70,7 @@ import scipy.linalg
 from companion.codegen import FastCall, compiled
 from companion.config import Section
 from companion.model import NU, NX, Vehicle, rk4
+from companion.control.rti_direct import DirectRti
 
 __all__ = ["NMPCConfig", "NMPCResult", "NMPC", "OCP", "IpoptBackend", "RtiBackend", "BACKENDS",
            "parse_nmpc_config", "riccati_terminal", "shooting_step", "STATE_NAMES"]
@@ -442,7 +443,7 @@ class RtiBackend:
 
     name = "rti"
 
-    def __init__(self, ocp: OCP, *, compile: bool = True) -> None:
+    def __init__(self, ocp: OCP, *, compile: bool = True, direct: bool | None = None) -> None:
         cfg = ocp.cfg
         if cfg.delta_tau:
             raise ValueError("solver rti does not support delta_tau (it couples stages); "
@@ -535,14 +536,116 @@ class RtiBackend:
         # the full z = [x_0, QP solution]: the QP writes into the tail of this array
         self._zfull = np.zeros(nz)
         self._qcall.bind_res(0, self._zfull[NX:])
+        # the direct path (companion.control.rti_direct): shift, data and HPIPM in one C call
+        self.direct: DirectRti | None = None
+        self.direct_error = ""
+        if direct is None:
+            direct = compile
+        if direct and DirectRti.available():
+            try:
+                self.direct = DirectRti(
+                    self._direct_data(lin, wv, pv, Xb, Ub, XR, UR, x0, Qs, R, P), N, NU,
+                    R, Qs, P, iter_max=50, mu0=_HPIPM_MU0, warm_start=0,
+                    lbz=self._lbz, ubz=self._ubz)
+            except (RuntimeError, MemoryError, OSError) as exc:
+                self.direct_error = str(exc)
+                log.warning("RTI: direct HPIPM call unavailable (%s): using CasADi's conic", exc)
+        #: ms of the last solve spent in compiled code (QP data + QP solve), for the benches
+        self.compiled_ms = 0.0
+
+    def _direct_data(self, lin, wv, pv, Xb, Ub, XR, UR, x0, Qs, R, P) -> ca.Function:
+        """The QP data in HPIPM's stage form (see :class:`DirectRti`), from the same
+        linearisation and the same expressions as the sparse data, negated and halved where
+        CasADi's HPIPM interface negates and halves them (exact in floating point)."""
+        N = self.ocp.N
+        Fk, Ak, Bk = lin.map(N)(Xb[:, :N], Ub)
+        NUk = self.ocp.nu
+        bs = []
+        for k in range(N):
+            A_, B_ = Ak[:, k * NX:(k + 1) * NX], Bk[:, k * NUk:(k + 1) * NUk]
+            r = -(Fk[:, k] - A_ @ Xb[:, k] - B_ @ Ub[:, k])
+            if k == 0:
+                r = r - A_ @ x0
+            bs.append(-r)
+        g = [-2 * ca.DM(R) @ UR[:, 0]]
+        for k in range(1, N):
+            g += [-2 * ca.DM(Qs) @ XR[:, k], -2 * ca.DM(R) @ UR[:, k]]
+        g.append(-2 * ca.DM(P) @ XR[:, N])
+        A_out = ca.densify(Ak[:, NX:]) if N > 1 else ca.MX.zeros(NX, NX)
+        return ca.Function("rti_hpipm_data", [wv, pv],
+                           [A_out, ca.densify(Bk), ca.densify(ca.vertcat(*bs)),
+                            ca.densify(0.5 * ca.vertcat(*g))])
 
     def set_input_bounds(self, lo: np.ndarray, hi: np.ndarray) -> None:
         """Bounds of the inputs at every node, (N, nu) each: QP data, nothing recompiled."""
         self._lbz[self._iu_q] = lo
         self._ubz[self._iu_q] = hi
 
-    def solve(self, p: np.ndarray, w0: np.ndarray, lam_w: np.ndarray | None,
-              lam_g: np.ndarray | None) -> BackendResult:
+    def solve(self, p: np.ndarray, w0: np.ndarray | None, lam_w: np.ndarray | None,
+              lam_g: np.ndarray | None, shift: tuple[np.ndarray, int] | None = None
+              ) -> BackendResult:
+        """One RTI tick (or a cold start's SQP) from the guess ``w0``, or, with ``shift`` =
+        (plan, k), from the stored plan shifted by k whole intervals (done in C on the direct
+        path; node 0 is always p's x_0)."""
+        if self.direct is not None:
+            return self._solve_direct(p, w0, lam_w, shift)
+        if w0 is None:
+            w0 = self._shifted_guess(p, *shift)
+        return self._solve_conic(p, w0, lam_w)
+
+    def _shifted_guess(self, p: np.ndarray, plan: np.ndarray, k: int) -> np.ndarray:
+        N = self.ocp.N
+        X, U = self.ocp.split(plan)
+        kx = np.minimum(np.arange(N + 1) + k, N)
+        X = X[kx]
+        X[0] = p[:NX]
+        return self.ocp.join(X, U[np.minimum(kx[:N], N - 1)])
+
+    def _solve_direct(self, p: np.ndarray, w0: np.ndarray | None, lam_w: np.ndarray | None,
+                      shift: tuple[np.ndarray, int] | None) -> BackendResult:
+        cfg = self.ocp.cfg
+        cold = lam_w is None
+        iters = cfg.max_iter if cold else cfg.sqp_iterations
+        d = self.direct
+        d.p[:] = p
+        if shift is not None:
+            d.wprev[:] = shift[0]
+            k = shift[1]
+        else:
+            d.wprev[:] = w0
+            k = -1
+        info, wout = d.info, d.wout
+        t0 = time.perf_counter()
+        status, done, compiled_ms = "not run", 0, 0.0
+        w = d.wprev
+        for it in range(iters):
+            st = d(k)
+            compiled_ms += info[2] + info[3]
+            done = it + 1
+            if st != 0:
+                self.compiled_ms = compiled_ms
+                return BackendResult(wout.copy(), None, None, False, f"QP failed: {int(st)}",
+                                     done, math.nan)
+            step = float(np.max(np.abs(wout - w))) if cold else 0.0
+            status = "RTI step" if not cold else "SQP converged"
+            if cold and step < _COLD_STEP_TOL:
+                break
+            if time.perf_counter() - t0 > cfg.max_cpu_time:
+                status = "time budget"
+                break
+            if it + 1 < iters:
+                d.wprev[:] = wout
+                w, k = d.wprev, -1
+        else:
+            if cold:
+                status = "SQP iteration limit"
+        self.compiled_ms = compiled_ms
+        w = wout.copy()
+        ok = bool(np.all(np.isfinite(w)))
+        return BackendResult(w, np.zeros(0), np.zeros(0), ok, status, done, math.nan)
+
+    def _solve_conic(self, p: np.ndarray, w0: np.ndarray, lam_w: np.ndarray | None
+                     ) -> BackendResult:
         cfg = self.ocp.cfg
         cold = lam_w is None
         iters = cfg.max_iter if cold else cfg.sqp_iterations
@@ -554,10 +657,14 @@ class RtiBackend:
         zx[:NX] = p[:NX]
         t0 = time.perf_counter()
         status, done = "not run", 0
+        compiled_ms = 0.0
         for it in range(iters):
             w_in[:] = w
+            tc = time.perf_counter()
             dcall()
             qcall()
+            compiled_ms += (time.perf_counter() - tc) * 1e3
+            self.compiled_ms = compiled_ms
             st = qcall.stats()
             done = it + 1
             if not st.get("success", False):
@@ -685,6 +792,17 @@ class NMPC:
         Us = U[ku]
         return Xs, Us
 
+    def _whole_shift(self, t: float) -> int | None:
+        """Intervals from the stored plan's start to ``t`` when that is a whole number (the
+        controller solves on the NMPC grid), else None (no plan, or a fractional shift)."""
+        if self._w is None or self._plan_t is None:
+            return None
+        s = (t - self._plan_t) / self.cfg.dt
+        k = round(s)
+        if s < -1e-9 or abs(s - k) >= 1e-9:
+            return None
+        return int(k)
+
     def fallback(self, t: float) -> np.ndarray | None:
         """The input the last good plan holds at time ``t`` (None if there is none)."""
         sh = self._shifted(t)
@@ -703,19 +821,28 @@ class NMPC:
             return NMPCResult(np.zeros(NU), False, "non-finite input", 0.0)
         if self._rate is not None:
             self._rate_bounds(u_prev)
-        sh = self._shifted(t)
-        if sh is None:
-            # cold start: the reference inputs and the state held at x0 (x_0 exact)
-            Xg = np.repeat(x0[None, :], N + 1, axis=0)
-            Ug = np.clip(tau_ref, self._stage_lo, self._stage_hi)
-            lam_w = lam_g = None
-        else:
-            Xg, Ug = sh      # fresh arrays
-            Xg[0] = x0
+        k = self._whole_shift(t)
+        shift = None
+        if k is not None and getattr(self.backend, "direct", None) is not None:
+            # a whole number of intervals: the backend shifts the stored plan itself
+            w0, shift = None, (self._w, k)
             lam_w, lam_g = self._lam_w, self._lam_g
+        else:
+            sh = self._shifted(t)
+            if sh is None:
+                # cold start: the reference inputs and the state held at x0 (x_0 exact)
+                Xg = np.repeat(x0[None, :], N + 1, axis=0)
+                Ug = np.clip(tau_ref, self._stage_lo, self._stage_hi)
+                lam_w = lam_g = None
+            else:
+                Xg, Ug = sh      # fresh arrays
+                Xg[0] = x0
+                lam_w, lam_g = self._lam_w, self._lam_g
+            w0 = self.ocp.join(Xg, Ug)
         t0 = time.perf_counter()
         try:
-            r = self.backend.solve(p, self.ocp.join(Xg, Ug), lam_w, lam_g)
+            r = (self.backend.solve(p, w0, lam_w, lam_g) if shift is None
+                 else self.backend.solve(p, w0, lam_w, lam_g, shift))
         except RuntimeError as exc:  # CasADi evaluation errors
             ms = (time.perf_counter() - t0) * 1e3
             return NMPCResult(np.zeros(NU), False, f"error: {exc}".splitlines()[0], ms)

@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
-    from companion.ui.console import StatusLine
+    from companion.ui.console import StatusLine, position_text, shown_position
     from companion.service.loop import RateLoop
     from companion.service.companion import Companion
     from companion.service.settings import load_companion_config
@@ -180,11 +180,12 @@ def run(args: argparse.Namespace) -> int:
                         companion.stop_requested = True
                 if now - last_line[0] >= 0.2:
                     last_line[0] = now
-                    err = np.linalg.norm(rep.x[:3] - rep.x_ref[:3]) if rep.x_ref is not None else float("nan")
+                    shown = shown_position(rep.mode, companion.gates.has_position, rep.x)
+                    err = float(np.linalg.norm(rep.x[:3] - rep.x_ref[:3])) \
+                        if rep.x_ref is not None and shown is not None else None
                     flown = now - engaged_at[0] if engaged_at else 0.0
                     status.show(f"  {rep.mode.value:9s} t {flown:5.1f}/{args.duration:.0f} s  "
-                                f"pos {np.array2string(rep.x[:3], precision=2, floatmode='fixed')}  "
-                                f"error {err:6.3f} m  tick {rep.tick_ms:5.1f} ms  "
+                                f"{position_text(shown, believed_error=err)}  tick {rep.tick_ms:5.1f} ms  "
                                 f"overruns {loop.stats.overruns}")
 
             def should_stop() -> bool:

@@ -24,7 +24,7 @@ import numpy as np
 
 from companion.ui import cliargs
 from companion.config import ConfigError
-from companion.ui.console import add_log_file, setup_logging
+from companion.ui.console import add_log_file, position_text, setup_logging, shown_position
 from companion.safety.handback import SafeModeRequest
 from companion.vehicle.link import Link, LinkError
 from companion.service.loop import RateLoop
@@ -116,14 +116,15 @@ def _telemetry(spec: list[str] | None):
 
 def status_text(companion: Any, rep: Any, overruns: int) -> str:
     """The one-line status, in the pilot's words: supervisor mode, armed, the vehicle's mode,
-    position, tracking error, loop overruns."""
+    position and the believed tracking error (none in PREFLIGHT: :func:`shown_position`), loop
+    overruns, a held preflight refusal."""
 
     vm = companion.vehicle_mode
-    err = ""
-    if rep.x_ref is not None and rep.x is not None:
-        err = f"  error {np.linalg.norm(rep.x[:3] - rep.x_ref[:3]):.3f} m"
-    pos = "-" if rep.x is None or not companion.gates.has_position else \
-        np.array2string(rep.x[:3], precision=2, floatmode="fixed")
+    shown = shown_position(rep.mode, companion.gates.has_position, rep.x)
+    err = None
+    if shown is not None and rep.x_ref is not None:
+        err = float(np.linalg.norm(rep.x[:3] - rep.x_ref[:3]))
+    pos = position_text(shown, believed_error=err)
     lat = ""
     if getattr(rep, "rtt_ms", None) is not None:
         lat += f"  rtt {rep.rtt_ms:.0f} ms"
@@ -135,7 +136,7 @@ def status_text(companion: Any, rep: Any, overruns: int) -> str:
     if refusal:
         item += f"  refused: {refusal}"
     return (f"{companion.supervisor.mode.value:9s} {'armed' if companion.armed else 'disarmed':8s} "
-            f"{mode_name(vm) if vm is not None else '-':8s} pos {pos}{err}{lat}  overruns {overruns}{item}")
+            f"{mode_name(vm) if vm is not None else '-':8s} {pos}{lat}  overruns {overruns}{item}")
 
 
 def start_web(companion: Any):

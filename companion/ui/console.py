@@ -14,9 +14,10 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Callable, TextIO
+from typing import Callable, Sequence, TextIO
 
-__all__ = ["StatusLine", "Progress", "setup_logging", "format_duration"]
+__all__ = ["StatusLine", "Progress", "setup_logging", "format_duration", "shown_position",
+           "position_text"]
 
 _ERASE = "\r\x1b[K"
 
@@ -33,6 +34,31 @@ def format_duration(seconds: float) -> str:
         return f"{m}m{s:02d}s"
     h, m = divmod(m, 60)
     return f"{h}h{m:02d}m"
+
+
+def shown_position(mode: object, has_position: bool, x: Sequence[float] | None) -> Sequence[float] | None:
+    """The position a person is shown (the live line, the page): None while the companion is
+    waiting for the link or in PREFLIGHT, or before any position sample was accepted, never the
+    zeros the state starts from."""
+    from companion.safety.supervisor import Mode
+
+    if x is None or not has_position or mode in (Mode.WAIT_LINK, Mode.PREFLIGHT):
+        return None
+    return x[:3]
+
+
+def position_text(position: Sequence[float] | None, *, believed_error: float | None = None,
+                  true_error: float | None = None) -> str:
+    """``pos [..]`` and the error against the reference, labelled: *believed* is the companion's
+    own estimate (what it flies on), *true* is the simulator's truth (only a bench knows it)."""
+    if position is None:
+        return "pos -"
+    text = "pos [" + " ".join(f"{float(v):.2f}" for v in position[:3]) + "]"
+    if true_error is not None and math.isfinite(true_error):
+        text += f"  true error {true_error:.3f} m"
+    if believed_error is not None and math.isfinite(believed_error):
+        text += f"  believed error {believed_error:.3f} m"
+    return text
 
 
 class StatusLine:

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.ui.console import shown_position
 from companion.vehicle.ardusub import mode_name
 
 __all__ = ["Snapshot", "ReleaseEvent", "SettingsRequest", "WebLink", "SnapshotPublisher",
@@ -225,8 +226,8 @@ class SnapshotPublisher:
         self.seq += 1
         self._note_releases(companion)
         self._note_plan(companion)
-        has_pos = report.x is not None and companion.gates.has_position
-        pos = report.x[:3] if has_pos else None
+        pos = shown_position(report.mode, companion.gates.has_position, report.x)
+        has_pos = pos is not None
         ref = report.p_ref_now if report.p_ref_now is not None else (
             report.x_ref[:3] if report.x_ref is not None else None)
         err = None

@@ -60,6 +60,7 @@ import dataclasses
 import logging
 import math
 import os
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -76,7 +77,8 @@ from companion.thrust.thrusters import T200Curve, ThrusterConfig, load_thrusters
 
 __all__ = ["ControllerConfig", "ControlResult", "TrackingController", "load_controller_config",
            "preset_names", "build_controller_code", "feedforward_function", "CONTROLLER_FILE",
-           "YawConfig", "parse_yaw_config", "govern_yaw", "continuous_heading"]
+           "YawConfig", "parse_yaw_config", "govern_yaw", "continuous_heading",
+           "reference_function"]
 
 CONTROLLER_FILE = "controller.yaml"
 log = logging.getLogger(__name__)
@@ -215,6 +217,22 @@ class _AxesState:
         self.psi = traj.psi
         self.t_end = t_end
 
+    def coefficients(self) -> np.ndarray:
+        """This trajectory as the coefficient vector of :func:`reference_function`."""
+        ps = self.psi
+        sin = ps.fn == "sin"
+        yaw = {"heading": self.heading, "psi_offset": ps.offset, "psi_rate": ps.rate,
+               "psi_amp": ps.amp, "psi_omega": ps.omega, "psi_is_sin": float(sin),
+               # as Axis.derivs forms them
+               "psi_k_v": ps.amp * ps.omega if sin else -ps.amp * ps.omega,
+               "psi_k_a": -ps.amp * ps.omega ** 2,
+               "t_end": math.inf if self.t_end is None else self.t_end}
+        axes = {"omega": self.omega, "offset": self.offset, "rate": self.rate,
+                "is_sin": self.is_sin.astype(float), "k_p": self.k_p, "k_v": self.k_v,
+                "k_a": self.k_a, "origin": self.origin}
+        return np.concatenate([np.asarray(axes[k], dtype=float) for k in _COEFF_AXES]
+                              + [np.array([yaw[k] for k in _COEFF_YAW], dtype=float)])
+
     @staticmethod
     def of(ref: Reference) -> "_AxesState | None":
         if type(ref) is Trajectory:
@@ -276,6 +294,16 @@ class TrackingController:
         self.l1 = L1Adaptive(vehicle, config.l1, config.control_dt, self.tau_max)
         self._tau_id = FastCall(feedforward_function(vehicle, config.nmpc))  # v_c = 0
         self._node_offsets = config.nmpc.dt * np.arange(config.nmpc.N + 1)
+        # the fast path: the NMPC's parameters in one compiled call (reference_function), when
+        # the NMPC solves in C too (the direct RTI backend); else the Python reference path
+        self._prep: FastCall | None = None
+        if getattr(self.nmpc.backend, "direct", None) is not None:
+            fn, _ = compiled(reference_function(vehicle, config,
+                                                self.nmpc.nu if self.thrust_level else 0))
+            self._prep = FastCall(fn)
+            self._set_prep_pinv()
+        #: ms of the last tick in compiled code (the parameters, QP data and QP), for benches
+        self.compiled_ms = 0.0
         self._ref_for: Reference | None = None
         self._ref_fast: _AxesState | None = None
         self.reset(np.concatenate([trajectory.eta0, np.zeros(6)]))
@@ -329,6 +357,46 @@ class TrackingController:
         alloc = Allocator(cfg)
         self.nmpc.set_input_bounds(alloc.lower, alloc.upper)
         self.thrusters, self.allocator = cfg, alloc
+        self._set_prep_pinv()
+
+    def use_reference_path(self) -> None:
+        """From now on the Python reference and feed-forward and CasADi's HPIPM conic: the
+        path the compiled one (:func:`reference_function`, :mod:`companion.control.rti_direct`)
+        is checked against (same plan to rounding)."""
+        self._prep = None
+        if getattr(self.nmpc.backend, "direct", None) is not None:
+            self.nmpc.backend.direct = None
+
+    def _set_prep_pinv(self) -> None:
+        if self._prep is not None and self.thrust_level:   # column-major (n, 6)
+            self._prep.args[6][:] = self.allocator.pseudo_inverse.T.ravel()
+
+    def _compiled_params(self, t: float, x: np.ndarray) -> np.ndarray | None:
+        """The NMPC's parameters by the compiled :func:`reference_function` (None when the
+        reference is not one it evaluates: the caller takes the Python path). Re-anchors the
+        heading as :meth:`step` does."""
+        if self.trajectory is not self._ref_for:
+            self._ref_for, self._ref_fast = self.trajectory, _AxesState.of(self.trajectory)
+            if self._ref_fast is not None:
+                self._prep.args[1][:] = self._ref_fast.coefficients()
+        if self._ref_fast is None:
+            return None
+        prep = self._prep
+        a = prep.args
+        a[0][0] = t
+        a[2][:] = x
+        a[3][0] = 0.0 if self._psi_prev is None else self._psi_prev
+        a[4][0] = self._psi_prev is not None
+        a[5][:] = self.nmpc.tau_prev
+        prep()
+        p = prep.res[0]
+        if prep.res[1][0]:
+            # re-anchored by 2 pi: the stored plan is on the other branch; start cold
+            self.nmpc.reset()
+            self.reanchored += 1
+            p[-self.nmpc.nu:] = self.nmpc.tau_prev
+        self._psi_prev = float(p[5])
+        return p
 
     def reset(self, x0: np.ndarray) -> None:
         self.nmpc.reset()
@@ -397,7 +465,17 @@ class TrackingController:
         else:
             tau_l1, sigma_hat = np.zeros(NU), np.zeros(NU)
         solve_ms, solved = 0.0, False
-        if self._tick % self.config.nmpc_every == 0:
+        p = None
+        if self._tick % self.config.nmpc_every == 0 and self._prep is not None:
+            tc = time.perf_counter()
+            p = self._compiled_params(t, x)
+            prep_ms = (time.perf_counter() - tc) * 1e3
+        if p is not None:
+            r = self.nmpc.solve_params(t, p)
+            self.compiled_ms = prep_ms + self.nmpc.backend.compiled_ms
+            solve_ms, solved = r.solve_ms, True
+            self._take(r, t)
+        elif self._tick % self.config.nmpc_every == 0:
             ts = t + self._node_offsets
             sampled = self._sample(ts)
             psi_c, jumped = continuous_heading(float(x[5]), self._psi_prev, float(sampled[3][0]),
@@ -411,19 +489,9 @@ class TrackingController:
             x0[5] = psi_c
             x_ref, tau_ref = self._reference(ts, psi_c, sampled)
             r = self.nmpc.solve(t, x0, x_ref, tau_ref)
+            self.compiled_ms = getattr(self.nmpc.backend, "compiled_ms", 0.0)
             solve_ms, solved = r.solve_ms, True
-            self._ok, self._status = r.ok, r.status
-            if r.ok:
-                u = r.tau if r.f is None else r.f
-            else:
-                fb = self.nmpc.fallback(t)
-                u = np.zeros(self.nmpc.nu) if fb is None else fb
-            if self.thrust_level:
-                lo, hi = self.nmpc.input_bounds   # a fallback plan may predate new bounds
-                self.f_b = np.clip(u, lo, hi)
-                self.tau_b = self.B @ self.f_b
-            else:
-                self.tau_b = u
+            self._take(r, t)
         self._tick += 1
         if self.thrust_level:
             return self._thrust_tick(x, tau_l1, sigma_hat, solve_ms, solved, filtered)
@@ -436,6 +504,21 @@ class TrackingController:
         return ControlResult(tau, self.tau_b.copy(), tau_l1, sigma_hat, ok,
                              self._status, solve_ms, solved)
 
+
+    def _take(self, r, t: float) -> None:
+        """The solve's input as tau_b (f_b), or the safe action when it failed (module doc)."""
+        self._ok, self._status = r.ok, r.status
+        if r.ok:
+            u = r.tau if r.f is None else r.f
+        else:
+            fb = self.nmpc.fallback(t)
+            u = np.zeros(self.nmpc.nu) if fb is None else fb
+        if self.thrust_level:
+            lo, hi = self.nmpc.input_bounds   # a fallback plan may predate new bounds
+            self.f_b = np.clip(u, lo, hi)
+            self.tau_b = self.B @ self.f_b
+        else:
+            self.tau_b = u
 
     def _thrust_tick(self, x: np.ndarray, tau_l1: np.ndarray, sigma_hat: np.ndarray,
                      solve_ms: float, solved: bool, filtered: bool) -> ControlResult:
@@ -462,6 +545,123 @@ def feedforward_function(vehicle: Vehicle, nmpc: NMPCConfig):
     if nmpc.solver == "rti":
         fn, _ = compiled(fn)
     return fn
+
+
+#: layout of the trajectory coefficients that :func:`reference_function` reads (:meth:`_AxesState.coefficients`)
+_COEFF_AXES = ("omega", "offset", "rate", "is_sin", "k_p", "k_v", "k_a", "origin")   # 3 each
+_COEFF_YAW = ("heading", "psi_offset", "psi_rate", "psi_amp", "psi_omega", "psi_is_sin",
+              "psi_k_v", "psi_k_a", "t_end")
+N_COEFFS = 3 * len(_COEFF_AXES) + len(_COEFF_YAW)
+
+
+def _wrap_sx(a):
+    """:func:`companion.mission.reference.wrap_pi` on CasADi symbols (same arithmetic but for
+    exact ties, a / 2 pi = k + 1/2, which round up here and to even there)."""
+    import casadi as ca
+    return a - 2.0 * math.pi * ca.floor(a / (2.0 * math.pi) + 0.5)   # ties: np.round is even
+
+
+def reference_function(vehicle: Vehicle, config: ControllerConfig, thrusts: int = 0
+                       ) -> "ca.Function":
+    """Everything a solving tick does before the QP, in one compiled function::
+
+        (t, coefficients, x (12), psi_prev, has_prev, u_prev (nu)[, pinv (n, 6)])
+            -> (params = [x0, vec(X_R), vec(u_R), u_prev], jumped)
+
+    The same arithmetic as the Python path, to rounding: the trajectory sampled at the NMPC's
+    nodes (:class:`_AxesState`, from the coefficient vector of :meth:`_AxesState.coefficients`),
+    the measured yaw as a continuous heading (:func:`continuous_heading`; ``jumped`` = 1 when
+    it was re-anchored: the caller starts cold), x0 = x with that heading, the yaw reference
+    governed from it (:func:`govern_yaw`), the level reference
+    (:func:`companion.mission.reference.body_reference`), the feed-forward
+    (:func:`feedforward_function`, ``input_cost: feedforward``; else zeros) and, with
+    ``thrusts`` = n > 0 (thrust-level presets), its minimum-norm thrusts through the
+    allocation's pseudo-inverse ``pinv`` (an input: it changes when a thruster fails)."""
+    import casadi as ca
+
+    n = config.nmpc
+    N = n.N
+    SX = ca.SX
+    t = SX.sym("t")
+    cf = SX.sym("coefficients", N_COEFFS)
+    x = SX.sym("x", NX)
+    psi_prev, has_prev = SX.sym("psi_prev"), SX.sym("has_prev")
+    nu = thrusts or NU
+    u_prev = SX.sym("u_prev", nu)
+    Pinv = SX.sym("pinv", nu, NU)
+    ax = {k: cf[3 * i: 3 * i + 3].T for i, k in enumerate(_COEFF_AXES)}      # (1, 3) rows
+    yw = {k: cf[3 * len(_COEFF_AXES) + i] for i, k in enumerate(_COEFF_YAW)}
+    # -- the trajectory at the nodes (_AxesState.sample) ------------------------------------
+    ts = t + ca.DM(n.dt * np.arange(N + 1))                                    # (N+1, 1)
+    tt = ca.fmin(ts, yw["t_end"])
+    tc = ca.repmat(tt, 1, 3)
+    wt = ca.repmat(ax["omega"], N + 1, 1) * tc
+    sn, cs = ca.sin(wt), ca.cos(wt)
+    is_sin = ca.repmat(ax["is_sin"], N + 1, 1)
+    fp = ca.if_else(is_sin, sn, cs)
+    fv = ca.if_else(is_sin, cs, sn)
+    rows = lambda k: ca.repmat(ax[k], N + 1, 1)   # noqa: E731
+    P = rows("offset") + rows("rate") * tc + rows("k_p") * fp
+    V = rows("rate") + rows("k_v") * fv
+    A = rows("k_a") * fp
+    ch, sh = ca.cos(yw["heading"]), ca.sin(yw["heading"])
+
+    def rot(q, c, s):   # rotate_z of (N+1, 3) rows
+        return ca.horzcat(c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1], q[:, 2])
+
+    P, V, A = rot(P, ch, sh), rot(V, ch, sh), rot(A, ch, sh)
+    P = P + rows("origin")
+    pw = yw["psi_omega"] * tt
+    ps, pc = ca.sin(pw), ca.cos(pw)
+    psin = yw["psi_is_sin"]
+    psi_r = (yw["psi_offset"] + yw["psi_rate"] * tt
+             + yw["psi_amp"] * ca.if_else(psin, ps, pc)) + yw["heading"]
+    r = yw["psi_rate"] + yw["psi_k_v"] * ca.if_else(psin, pc, ps)
+    rd = yw["psi_k_a"] * ca.if_else(psin, ps, pc)
+    after = ts > yw["t_end"]
+    V = ca.if_else(ca.repmat(after, 1, 3), 0.0, V)
+    A = ca.if_else(ca.repmat(after, 1, 3), 0.0, A)
+    r, rd = ca.if_else(after, 0.0, r), ca.if_else(after, 0.0, rd)
+    # -- the continuous heading (continuous_heading) ---------------------------------------
+    h = config.yaw.hysteresis
+    psi_m = x[5]
+    cont = psi_prev + _wrap_sx(psi_m - psi_prev)
+    keep = ca.logic_and(has_prev, ca.fabs(cont - psi_r[0]) <= math.pi + h)
+    psi_c = ca.if_else(keep, cont, psi_r[0] + _wrap_sx(psi_m - psi_r[0]))
+    jumped = ca.logic_and(ca.logic_not(keep), has_prev)
+    x0 = ca.vertcat(x[:5], psi_c, x[6:])
+    # -- the yaw governed from it (govern_yaw) ----------------------------------------------
+    psi = psi_r
+    rate = config.yaw.rate_max
+    if rate > 0.0:
+        lim = ca.DM(rate * (n.dt * np.arange(N + 1)))
+        d = psi - psi_c
+        hi, lo = d > lim, d < -lim
+        clipped = ca.logic_or(hi, lo)
+        psi = ca.if_else(clipped, psi_c + ca.fmin(ca.fmax(d, -lim), lim), psi)
+        r = ca.if_else(hi, rate, ca.if_else(lo, -rate, r))
+        rd = ca.if_else(clipped, 0.0, rd)
+    # -- the level reference (body_reference) and the feed-forward --------------------------
+    c, s_ = ca.cos(-psi), ca.sin(-psi)
+    u_b = c * V[:, 0] - s_ * V[:, 1]
+    v_b = s_ * V[:, 0] + c * V[:, 1]
+    a_u = c * A[:, 0] - s_ * A[:, 1]
+    a_v = s_ * A[:, 0] + c * A[:, 1]
+    z = SX.zeros(N + 1, 1)
+    XR = ca.horzcat(P, z, z, psi, u_b, v_b, V[:, 2], z, z, r).T                # (12, N+1)
+    nu_dot = ca.horzcat(a_u + r * v_b, a_v - r * u_b, A[:, 2], z, z, rd).T
+    if n.input_cost == "feedforward":
+        UR = inverse_dynamics(vehicle).map(N)(XR[:, :N], nu_dot[:, :N], ca.DM.zeros(3, N))
+    else:
+        UR = SX.zeros(NU, N)
+    ins = [t, cf, x, psi_prev, has_prev, u_prev]
+    names = ["t", "coefficients", "x", "psi_prev", "has_prev", "u_prev"]
+    if thrusts:
+        UR = Pinv @ UR
+        ins.append(Pinv)
+        names.append("pinv")
+    out = ca.densify(ca.vertcat(x0, ca.vec(XR), ca.vec(UR), u_prev))
+    return ca.Function("rti_reference", ins, [out, jumped], names, ["params", "jumped"])
 
 
 def build_controller_code(cfg) -> dict:

@@ -816,11 +816,17 @@ class NMPC:
         x_ref = np.asarray(x_ref, dtype=float).reshape(N + 1, NX)
         tau_ref = np.asarray(tau_ref, dtype=float).reshape(N, self.nu)
         u_prev = self.tau_prev if tau_prev is None else np.asarray(tau_prev, dtype=float)
-        p = self.ocp.params(x0, x_ref, tau_ref, u_prev)
+        return self.solve_params(t, self.ocp.params(x0, x_ref, tau_ref, u_prev))
+
+    def solve_params(self, t: float, p: np.ndarray) -> NMPCResult:
+        """:meth:`solve` from the OCP's parameter vector ``p`` = [x0, vec(X_R), vec(u_R),
+        u_prev] (:meth:`OCP.params`), e.g. formed by compiled code (the controller's fast path)."""
+        N = self.ocp.N
         if not np.isfinite(p).all():
             return NMPCResult(np.zeros(NU), False, "non-finite input", 0.0)
+        x0 = p[:NX]
         if self._rate is not None:
-            self._rate_bounds(u_prev)
+            self._rate_bounds(p[-self.nu:])
         k = self._whole_shift(t)
         shift = None
         if k is not None and getattr(self.backend, "direct", None) is not None:
@@ -831,6 +837,8 @@ class NMPC:
             sh = self._shifted(t)
             if sh is None:
                 # cold start: the reference inputs and the state held at x0 (x_0 exact)
+                o = NX * (N + 2)
+                tau_ref = p[o: o + self.nu * N].reshape(N, self.nu)
                 Xg = np.repeat(x0[None, :], N + 1, axis=0)
                 Ug = np.clip(tau_ref, self._stage_lo, self._stage_hi)
                 lam_w = lam_g = None

@@ -15,7 +15,7 @@ master_seed: 16
 duration_s: 10                 # 5 s transient + 5 s judged (most releases come at 5 s)
 seeds: 42
 controllers: [nmpc, l1_nmpc]
-presets: [realtime]
+presets: [thrusters]
 transient_s: 5
 release_error_m: 1.0
 axes:

@@ -14,7 +14,7 @@ master_seed: 16
 duration_s: 10
 seeds: 12                      # random draws per grid cell, shared by every controller
 controllers: [nmpc, l1_nmpc]
-presets: [realtime]            # the companion's fast path (RTI)
+presets: [thrusters]           # the companion's fast path (RTI on the thrusts)
 transient_s: 5                 # the start transient excluded from the release check (s)
 release_error_m: 1.0           # after it, an error beyond this is a release (the pilot takes over)
 axes:

@@ -85,7 +85,7 @@ def test_a_message_on_engage_release_refusal_and_dead_thruster_once_each():
     tick(0.3, Mode.RELEASING)
     assert link.texts == [
         (4, "companion: engage refused: mission: sine climbs 10.0 m from 12.0 m"),
-        (5, "companion: engaged: sine (relative), realtime + L1"),
+        (5, "companion: engaged: sine (relative), thrusters + L1"),
         (2, "companion: thruster 5 failed (dead or stuck)"),
         (5, "companion: released: released from the web page"),
         (4, "companion: released: stale telemetry")]
@@ -140,5 +140,5 @@ def test_the_topside_sees_the_refusal_the_engage_the_values_and_the_release():
             n = sum(1 for t, nm, _ in values if nm == name and t_active + 0.5 <= t <= t_active + 2.5)
             assert n >= 2 * 2.0, (name, n)                      # >= 2 Hz over 2 s while engaged
         assert any(t.startswith("companion: engage refused: mission:") for t in texts()), texts()
-        assert "companion: engaged: hold (relative), realtime + L1" in texts()
+        assert "companion: engaged: hold (relative), thrusters + L1" in texts()
         assert "companion: released: released from the web page" in texts()

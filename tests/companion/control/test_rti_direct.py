@@ -1,0 +1,114 @@
+"""The compiled tick (issue 26): reference + feed-forward compiled, shift + QP data + HPIPM in C.
+
+Each test flies two controllers in lockstep on the same state (the reference controller's
+wrench drives an RK4 model of the vehicle): the fast path and the reference path (Python
+reference and CasADi's HPIPM conic, :meth:`TrackingController.use_reference_path`). The cold
+start gets a generous time budget so that both run the same number of SQP iterations (with the
+preset's 20 ms, how many fit depends on the machine's load).
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from companion.control.controller import TrackingController, load_controller_config
+from companion.control.rti_direct import DirectRti
+from companion.mission.reference import load_trajectory
+from companion.model import load_vehicle, rk4
+
+pytestmark = pytest.mark.skipif(not DirectRti.available(),
+                                reason="no HPIPM headers or library in the CasADi wheel")
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("ROV_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "rov-cache"))
+
+
+def _config(preset):
+    cfg = load_controller_config(preset=preset)
+    return dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, max_cpu_time=10.0))
+
+
+def _lockstep(preset, duration, traj=None, x0=None, each=None):
+    cfg = _config(preset)
+    veh = load_vehicle()
+    traj = traj or load_trajectory("sine")
+    fast = TrackingController(veh, cfg, traj, use_l1=True)
+    ref = TrackingController(veh, cfg, traj, use_l1=True)
+    ref.use_reference_path()
+    assert fast.nmpc.backend.direct is not None and ref.nmpc.backend.direct is None
+    F = rk4(veh, cfg.control_dt)
+    x = np.concatenate([traj.eta0, np.zeros(6)]) if x0 is None else np.asarray(x0, float)
+    fast.reset(x)
+    ref.reset(x)
+    worst = {"tau": 0.0, "f": 0.0, "compiled_ticks": 0}
+    for k in range(int(round(duration / cfg.control_dt))):
+        t = k * cfg.control_dt
+        if each is not None:
+            each(k, fast, ref)
+        a, b = ref.step(t, x), fast.step(t, x)
+        assert (a.ok, a.status, a.solved) == (b.ok, b.status, b.solved), t
+        worst["tau"] = max(worst["tau"], float(np.max(np.abs(a.tau - b.tau))))
+        if a.f is not None:
+            worst["f"] = max(worst["f"], float(np.max(np.abs(a.f - b.f))))
+        worst["compiled_ticks"] += int(b.solved and fast.compiled_ms > 0)
+        x = np.array(F(x, a.tau, np.zeros(3))).ravel()
+    assert fast.reanchored == ref.reanchored
+    return worst, fast
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("preset", ["realtime", "thrusters"])
+def test_the_compiled_tick_gives_the_same_wrench_and_thrusts_as_the_python_path(preset):
+    worst, _ = _lockstep(preset, 5.0)
+    assert worst["compiled_ticks"] > 90
+    assert worst["tau"] <= 1e-6 and worst["f"] <= 1e-6
+
+
+@pytest.mark.integration
+def test_a_failed_thruster_reaches_the_compiled_feedforward():
+    def fail_at_half_second(k, fast, ref):
+        if k == 100:
+            for c in (fast, ref):
+                c.set_failed([3])
+
+    worst, fast = _lockstep("thrusters", 1.5, each=fail_at_half_second)
+    assert 3 in fast.thrusters.failed
+    assert worst["tau"] <= 1e-6 and worst["f"] <= 1e-6
+
+
+@pytest.mark.integration
+def test_a_heading_across_180_degrees_is_re_anchored_as_in_python():
+    traj = load_trajectory("sine").placed(np.zeros(3), yaw=3.0)
+    x0 = np.concatenate([traj.eta0, np.zeros(6)])
+    x0[5] = -3.0          # the measured yaw on the wrapped branch, 0.28 rad from the reference
+
+    def lose_a_turn(k, fast, ref):   # as if the last heading had been a whole turn off
+        if k == 40:
+            for c in (fast, ref):
+                c._psi_prev += 2 * np.pi
+
+    worst, fast = _lockstep("realtime", 1.0, traj=traj, x0=x0, each=lose_a_turn)
+    assert fast.reanchored == 1
+    assert worst["tau"] <= 1e-6
+
+
+def test_a_fractional_shift_takes_the_python_guess_into_the_same_c_call():
+    cfg = _config("realtime")
+    veh, traj = load_vehicle(), load_trajectory("sine")
+    c = TrackingController(veh, cfg, traj, use_l1=False)
+    x = np.concatenate([traj.eta0, np.zeros(6)])
+    x_ref, tau_ref = c.reference(0.0, float(x[5]))
+    n = c.nmpc
+    assert n.solve(0.0, x, x_ref, tau_ref).ok
+    x_ref, tau_ref = c.reference(0.0125, float(x[5]))
+    r = n.solve(0.0125, x, x_ref, tau_ref)       # a quarter interval: not a whole shift
+    assert r.ok and n.backend.compiled_ms > 0
+    ref = TrackingController(veh, cfg, traj, use_l1=False)
+    ref.use_reference_path()
+    m = ref.nmpc
+    m.solve(0.0, x, *ref.reference(0.0, float(x[5])))
+    q = m.solve(0.0125, x, *ref.reference(0.0125, float(x[5])))
+    assert np.max(np.abs(r.tau - q.tau)) <= 1e-9

@@ -13,11 +13,14 @@ RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
 
 WORKDIR /app
 COPY pyproject.toml README.md /app/
+COPY requirements /app/requirements
 COPY companion /app/companion
 COPY sitl /app/sitl
 COPY config /app/config
 COPY blueos/entrypoint.sh /app/blueos/entrypoint.sh
-RUN pip install --no-cache-dir /app && chmod +x /app/blueos/entrypoint.sh
+# the lean vehicle install: no Rerun viewer, no Matplotlib (requirements/desktop.txt)
+RUN pip install --no-cache-dir -r /app/requirements/vehicle.txt \
+    && pip install --no-cache-dir --no-deps /app && chmod +x /app/blueos/entrypoint.sh
 
 ENV ROV_EXTENSION_DIR=/usr/blueos/extensions/bluerov-companion \
     ROV_SHIPPED_CONFIG=/app/config \

@@ -153,9 +153,13 @@ class RerunTelemetry:
 
     @classmethod
     def from_spec(cls, spec: list[str]) -> "RerunTelemetry":
-        import rerun as rr
-
         from companion.config import ConfigError
+
+        try:
+            import rerun as rr
+        except ImportError:        # the lean vehicle install (requirements/vehicle.txt) leaves it out
+            raise ConfigError(f"--rerun {' '.join(spec)}: the Rerun SDK is not installed (the vehicle "
+                              f"install leaves it out): pip install -r requirements/desktop.txt") from None
 
         kind = spec[0]
         if kind == "save" and len(spec) == 2:

@@ -35,8 +35,7 @@ def test_bad_config_is_one_line(tmp_path, capsys):
 
 @pytest.mark.integration
 def test_restore_vehicle_puts_motor_functions_back(capsys):
-    params = {f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)}
-    with running_emulator(params=params) as emu:
+    with running_emulator(params=PASSTHROUGH_PARAMS) as emu:
         url = f"tcp:127.0.0.1:{emu.ports[0]}"
         assert main(["restore-vehicle", "--connect", url, "--timeout", "10"]) == 0
         assert [int(emu.get_param(f"SERVO{s}_FUNCTION")) for s in range(1, 9)] == MOTORS
@@ -134,7 +133,10 @@ def test_rerun_bad_spec():
         RerunTelemetry.from_spec(["save"])
 
 
-PASSTHROUGH_PARAMS = {f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)}
+# the motors left in passthrough by a crash, on a vehicle without the reboot guard (with it, the
+# emulator's boot restores them itself: tests/sitl/emulator/test_reboot_guard.py)
+PASSTHROUGH_FUNCTIONS = [58 + s for s in range(1, 9)]
+PASSTHROUGH_PARAMS = {f"SERVO{s}_FUNCTION": f for s, f in enumerate(PASSTHROUGH_FUNCTIONS, 1)} | {"SCR_ENABLE": 0}
 GUIDED, MANUAL = 4, 19
 
 
@@ -186,7 +188,7 @@ def test_restore_vehicle_refuses_when_the_vehicle_stays_in_guided(capsys):
         assert main(["restore-vehicle", "--connect", url, "--timeout", "4"]) == 1
         err = capsys.readouterr().err
         assert "armed in GUIDED and did not switch to MANUAL" in err
-        assert [int(emu.get_param(f"SERVO{s}_FUNCTION")) for s in range(1, 9)] == list(PASSTHROUGH_PARAMS.values())
+        assert [int(emu.get_param(f"SERVO{s}_FUNCTION")) for s in range(1, 9)] == PASSTHROUGH_FUNCTIONS
 
 
 @pytest.mark.integration

@@ -302,8 +302,9 @@ class TrackingController:
                                                 self.nmpc.nu if self.thrust_level else 0))
             self._prep = FastCall(fn)
             self._set_prep_pinv()
-        #: ms of the last tick in compiled code (the parameters, QP data and QP), for benches
-        self.compiled_ms = 0.0
+        #: ms of the last solving tick in compiled calls (the parameters, QP data and QP), for
+        #: the benches (the step minus this is the Python overhead)
+        self.compiled_ms = self._prep_ms = 0.0
         self._ref_for: Reference | None = None
         self._ref_fast: _AxesState | None = None
         self.reset(np.concatenate([trajectory.eta0, np.zeros(6)]))
@@ -388,7 +389,9 @@ class TrackingController:
         a[3][0] = 0.0 if self._psi_prev is None else self._psi_prev
         a[4][0] = self._psi_prev is not None
         a[5][:] = self.nmpc.tau_prev
+        tc = time.perf_counter()
         prep()
+        self._prep_ms = (time.perf_counter() - tc) * 1e3
         p = prep.res[0]
         if prep.res[1][0]:
             # re-anchored by 2 pi: the stored plan is on the other branch; start cold
@@ -467,12 +470,10 @@ class TrackingController:
         solve_ms, solved = 0.0, False
         p = None
         if self._tick % self.config.nmpc_every == 0 and self._prep is not None:
-            tc = time.perf_counter()
             p = self._compiled_params(t, x)
-            prep_ms = (time.perf_counter() - tc) * 1e3
         if p is not None:
             r = self.nmpc.solve_params(t, p)
-            self.compiled_ms = prep_ms + self.nmpc.backend.compiled_ms
+            self.compiled_ms = self._prep_ms + self.nmpc.backend.compiled_ms
             solve_ms, solved = r.solve_ms, True
             self._take(r, t)
         elif self._tick % self.config.nmpc_every == 0:

@@ -9,7 +9,13 @@ no disturbance, 60 s, the ``tracking`` preset's OCP: N = 20, dt = 0.05 s):
 - ``thrusters_step``: the same for the thrust-level preset ``thrusters`` (NMPC over the eight
   thrusts + L1 + thrusts -> PWM, no allocation), flown in its own closed loop in the same run;
 - ``l1`` and ``allocation``: those two parts alone;
-- ``dompc``: do-mpc on the same OCP (discrete RK4 model, IPOPT), when do-mpc is installed.
+- ``dompc``: do-mpc on the same OCP (discrete RK4 model, IPOPT), when do-mpc is installed;
+- lockstep, per preset (``realtime``, ``thrusters``): the compiled tick (reference function,
+  then shift + QP data + HPIPM in one C call, :mod:`companion.control.rti_direct`) against the
+  reference path (Python reference, CasADi's HPIPM conic) on the same state at every tick:
+  both step times and their ratio, the compiled part and the Python overhead (step minus
+  compiled calls), and the largest wrench and thrust differences over the run. acados is not
+  installed here; the bench says so.
 
 Prints median / p99 / max per setup with the ratios to IPOPT and do-mpc, and the closed-loop
 mean position error; reports the first-use compile time of the generated code and the peak RSS
@@ -171,6 +177,74 @@ def _time_estimator(vehicle, t: np.ndarray, states: np.ndarray, taus: np.ndarray
     return out
 
 
+def _lockstep(cfg: ControllerConfig, vehicle, traj, duration: float) -> dict:
+    """The compiled tick against the reference path (Python reference and feed-forward,
+    CasADi's HPIPM conic: :meth:`TrackingController.use_reference_path`), two controllers
+    stepping on the same state at every tick (the reference's wrench drives an RK4 model of the
+    vehicle), the order alternating per solve. The cold start gets a 10 s budget so that both
+    run the same SQP iterations. Returns the solving ticks' times (ms), the compiled part of
+    the fast one's (reference function + shift, QP data and HPIPM in C) and the largest
+    wrench and thrust differences (N)."""
+    from companion.control.controller import TrackingController
+    cfg = dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, max_cpu_time=10.0))
+    fast = TrackingController(vehicle, cfg, traj, use_l1=True)
+    ref = TrackingController(vehicle, cfg, traj, use_l1=True)
+    ref.use_reference_path()
+    direct = getattr(fast.nmpc.backend, "direct", None)
+    F = rk4(vehicle, cfg.control_dt)
+    x = np.concatenate([traj.eta0, np.zeros(6)])
+    fast_ms, ref_ms, comp_ms, data_ms, qp_ms = [], [], [], [], []
+    d_tau = d_f = 0.0
+    flip = False
+    for k in range(int(round(duration / cfg.control_dt))):
+        t = k * cfg.control_dt
+        solving = k % cfg.nmpc_every == 0
+        flip ^= solving
+        t0 = time.perf_counter()
+        if flip:
+            a = ref.step(t, x)
+            t1 = time.perf_counter()
+            b = fast.step(t, x)
+            t2 = time.perf_counter()
+            ta, tb = t1 - t0, t2 - t1
+        else:
+            b = fast.step(t, x)
+            t1 = time.perf_counter()
+            a = ref.step(t, x)
+            t2 = time.perf_counter()
+            tb, ta = t1 - t0, t2 - t1
+        if b.solved and k > 0:
+            fast_ms.append(tb * 1e3)
+            ref_ms.append(ta * 1e3)
+            comp_ms.append(fast.compiled_ms)
+            if direct is not None:
+                data_ms.append(direct.info[2])
+                qp_ms.append(direct.info[3])
+        d_tau = max(d_tau, float(np.max(np.abs(a.tau - b.tau))))
+        if a.f is not None:
+            d_f = max(d_f, float(np.max(np.abs(a.f - b.f))))
+        x = np.array(F(x, a.tau, np.zeros(3))).ravel()
+    fast_ms, comp_ms = np.array(fast_ms), np.array(comp_ms)
+    med = lambda v: float(np.median(v)) if len(v) else float("nan")   # noqa: E731
+    return {"preset": cfg.preset, "compiled": direct is not None,
+            "step": _stats(fast_ms), "reference_step": _stats(np.array(ref_ms)),
+            "ratio": med(fast_ms) / med(ref_ms),
+            "compiled_ms": med(comp_ms), "qp_data_ms": med(data_ms), "hpipm_ms": med(qp_ms),
+            "python_overhead_ms": med(fast_ms - comp_ms),
+            "python_overhead_p99_ms": float(np.percentile(fast_ms - comp_ms, 99))
+            if fast_ms.size else float("nan"),
+            "max_dtau_n": d_tau, "max_df_n": d_f, "solves": int(fast_ms.size)}
+
+
+def _acados_note() -> str:
+    try:
+        import acados_template  # type: ignore  # noqa: F401
+    except ImportError:
+        return ("acados: not installed (it builds with cmake, not from PyPI): the side-by-side "
+                "is against the reference path (Python + CasADi's HPIPM conic) and IPOPT")
+    return "acados: installed, but no acados setup is wired into this bench yet"
+
+
 def _rss_probe(args: tuple) -> float:
     """In a fresh process: build and run the companion's controller only; peak RSS in MB."""
     preset, traj, duration = args
@@ -294,9 +368,15 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     backend = RtiBackend(OCP(veh, with_solver(base, "rti").nmpc))
     build = dict(backend.build_info, build_s=time.perf_counter() - t0)
+    direct = backend.direct.build_info if backend.direct is not None else None
+    build["direct"] = direct
     print(f"fast path code: {'compiled' if build['compiled'] else 'interpreted'}"
           f"{' (from cache)' if build['cached'] else ''}, compile {build['compile_s']:.1f} s, "
-          f"build {build['build_s']:.1f} s", flush=True)
+          f"build {build['build_s']:.1f} s; direct HPIPM call: "
+          + (f"compiled{' (from cache)' if direct['cached'] else ''}, compile "
+             f"{direct['compile_s']:.1f} s" if direct else
+             f"unavailable ({backend.direct_error or 'no HPIPM in the CasADi wheel'})"),
+          flush=True)
     del backend
 
     setups: list[dict] = []
@@ -355,6 +435,14 @@ def run(args: argparse.Namespace) -> int:
             setups.append(d)
             print(f"  dompc: closed loop done in {time.perf_counter() - t0:.0f} s", flush=True)
 
+    lock = []
+    for preset in (("realtime", THRUSTERS_PRESET) if THRUSTERS_PRESET in cliargs.preset_names()
+                   else ("realtime",)):
+        t0 = time.perf_counter()
+        lock.append(_lockstep(load_controller_config(preset=preset), veh, traj, args.duration))
+        print(f"  lockstep {preset}: done in {time.perf_counter() - t0:.0f} s", flush=True)
+    acados = _acados_note()
+
     rss = companion_rss_mb(args.preset, args.trajectory, min(args.duration, 10.0))
 
     by = {s["name"]: s for s in setups}
@@ -366,11 +454,21 @@ def run(args: argparse.Namespace) -> int:
                 if "dompc" in by and s["median_ms"] > 0 else float("nan"))
         print(f"{s['name']:14s} {s['median_ms']:7.3f}ms {s['p99_ms']:7.3f}ms {s['max_ms']:7.2f}ms "
               f" {r_ip:8.1f} {r_dm:8.1f} {s['mean_error_m']:8.4f}m {s['fallbacks']:9d}")
+    print(f"lockstep, {args.duration:g} s, compiled tick vs reference path (same state each tick):")
+    print(f"{'preset':10s} {'median':>8s} {'p99':>8s} {'ref med':>8s} {'ratio':>6s} "
+          f"{'compiled':>9s} {'QP data':>8s} {'HPIPM':>8s} {'Python':>8s} {'|dtau|':>8s} "
+          f"{'|df|':>8s}")
+    for lk in lock:
+        print(f"{lk['preset']:10s} {lk['step']['median_ms']:6.3f}ms {lk['step']['p99_ms']:6.3f}ms "
+              f"{lk['reference_step']['median_ms']:6.3f}ms {lk['ratio']:6.2f} "
+              f"{lk['compiled_ms']:7.3f}ms {lk['qp_data_ms']:6.3f}ms {lk['hpipm_ms']:6.3f}ms "
+              f"{lk['python_overhead_ms']:6.3f}ms {lk['max_dtau_n']:8.1e} {lk['max_df_n']:8.1e}")
+    print(acados)
     dev = 100 * (by["fast"]["mean_error_m"] / by["ipopt"]["mean_error_m"] - 1)
     print(f"fast path mean error vs full solve: {dev:+.2f} %;  companion peak RSS {rss:.0f} MB")
     if args.json:
         report = {"setups": [{k: s[k] for k in SETUP_KEYS} for s in setups],
-                  "peak_rss_mb": rss, "build": build,
+                  "peak_rss_mb": rss, "build": build, "lockstep": lock, "acados": acados,
                   "scenario": {"preset": args.preset, "trajectory": args.trajectory,
                                "condition": args.condition, "duration_s": args.duration}}
         args.json.parent.mkdir(parents=True, exist_ok=True)

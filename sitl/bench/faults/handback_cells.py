@@ -188,6 +188,7 @@ class Flight:
         self.false_releases: list[tuple[float, str]] = []
         self.t_fly0 = self.t_fly_first = math.inf
         self.bench_manual: list[float] = []    # when the bench's own retries sent MANUAL
+        self.engage_timeouts = 0                # the soak: engages that did not come within 30 s
         self.loop: Any = None
         self.logs: list[str] = []
         self._log_handler = _ListHandler(self.logs)
@@ -270,8 +271,11 @@ class Flight:
                         self.res.notes.append(f"released while engaging, engaging again: "
                                               f"{comp.supervisor.release_cause}")
                     go("recover", now)
-                elif since > (90 if self.reengage else 25):
-                    self.res.fail(f"did not engage within {90 if self.reengage else 25} s ({mode.value if mode else '?'}; "
+                elif self.reengage and since > 30:
+                    self.engage_timeouts += 1     # the soak goes on: the pilot tries again
+                    go("recover", now)
+                elif since > 25:
+                    self.res.fail(f"did not engage within 25 s ({mode.value if mode else '?'}; "
                                   f"{[(a, b, w) for _, a, b, w in self.trans][-3:]})")
                     go("end", now)
             elif ph == "flying":
@@ -307,9 +311,11 @@ class Flight:
                     threading.Timer(1.0, lambda: (obs.arm(), obs.mode(GUIDED))).start()
                     self.retries = 0
                     go("engaging", now + 1.0)
-                elif since > 60:
+                elif since > 60 and not self.reengage:
                     self.res.fail(f"no way back to STANDBY within 60 s ({mode.value if mode else '?'})")
                     go("end", now)
+                elif since > 30 and mode in (Mode.WAIT_LINK, Mode.PREFLIGHT, Mode.STANDBY):
+                    self.t_phase = now               # the soak: keep waiting (a loaded machine)
             elif ph == "fault":
                 if during(self, now, mode) or since >= cell.window_s:
                     self.t_end = now

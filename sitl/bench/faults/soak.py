@@ -19,6 +19,7 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
 from typing import Any
 
@@ -65,12 +66,21 @@ def run_soak(args: argparse.Namespace) -> AttackResult:
     hogs = _start_hogs(args.hogs, flight_s + 300.0) if args.hogs else []
     load0 = os.getloadavg()
     hog_cpu: list[float | None] = []
+    loads: list[float] = []                  # the 1-min load average, every 30 s
+    stop = threading.Event()
+
+    def sample_load() -> None:
+        while not stop.wait(30.0):
+            loads.append(round(os.getloadavg()[0], 2))
+
+    threading.Thread(target=sample_load, daemon=True).start()
     try:
         fl = Flight(cell, args, max_s=flight_s + 240.0, reengage=True)
         fl.res.rule = SOAK_RULE.format(minutes=minutes, hogs=args.hogs)
         fl.fly(lambda fl, now: None)
         hog_cpu = [_cpu_s(h.pid) for h in hogs]
     finally:
+        stop.set()
         for h in hogs:
             h.kill()
             h.wait(timeout=10)
@@ -114,6 +124,11 @@ def run_soak(args: argparse.Namespace) -> AttackResult:
         s = fl.proxy.stats(d)
         f[f"loss_{name}"] = round(s.lost / s.frames, 4) if s.frames else None
         f[f"frames_{name}"] = s.frames
+    f["engage_timeouts"] = fl.engage_timeouts
+    f["vehicle_disarms"] = sum(1 for (_, a, _), (_, b, _) in zip(fl.obs.armed, fl.obs.armed[1:]) if a and not b)
+    f["loadavg_1min_every_30s"] = loads
+    if loads:
+        f["loadavg_1min_median"] = round(float(np.median(loads)), 2)
     f.update(hogs=args.hogs, hog_cpu_s=hog_cpu, loadavg_start=[round(x, 2) for x in load0],
              loadavg_end=[round(x, 2) for x in load1], cpus=os.cpu_count(), sensors=cell.sensors)
     res.ok = res.ran and res.false_releases == 0 and res.unsafe_pwm_samples == 0 and res.foreign_pwm_samples == 0
@@ -137,7 +152,9 @@ def print_soak(res: AttackResult) -> None:
     print(f"  loss applied: up {f.get('loss_up')} of {f.get('frames_up')} frames, down {f.get('loss_down')} "
           f"of {f.get('frames_down')}")
     print(f"  load: {f.get('hogs')} hog(s), CPU s {f.get('hog_cpu_s')}; loadavg start {f.get('loadavg_start')}, "
-          f"end {f.get('loadavg_end')} on {f.get('cpus')} CPUs")
+          f"end {f.get('loadavg_end')}, 1-min median {f.get('loadavg_1min_median')} on {f.get('cpus')} CPUs")
+    print(f"  engages {f.get('engages')}, engage timeouts {f.get('engage_timeouts')}, vehicle disarms "
+          f"{f.get('vehicle_disarms')}")
     for n in res.notes:
         print(f"  note: {n}")
 

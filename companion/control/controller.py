@@ -291,6 +291,7 @@ class TrackingController:
         else:
             self.nmpc = NMPC(vehicle, config.nmpc)
         self.tau_max = np.array(config.nmpc.tau_max)
+        self._neg_tau_max = -self.tau_max
         self.l1 = L1Adaptive(vehicle, config.l1, config.control_dt, self.tau_max)
         self._tau_id = FastCall(feedforward_function(vehicle, config.nmpc))  # v_c = 0
         self._node_offsets = config.nmpc.dt * np.arange(config.nmpc.N + 1)
@@ -301,6 +302,7 @@ class TrackingController:
             fn, _ = compiled(reference_function(vehicle, config,
                                                 self.nmpc.nu if self.thrust_level else 0))
             self._prep = FastCall(fn)
+            self._prep.bind_res(0, self.nmpc.backend.direct.p)   # straight into the QP's input
             self._set_prep_pinv()
         #: ms of the last solving tick in compiled calls (the parameters, QP data and QP), for
         #: the benches (the step minus this is the Python overhead)
@@ -456,7 +458,7 @@ class TrackingController:
         given, the L1 adopts it as ``sigma_hat`` instead of running its own one-sample law on
         ``x`` (:mod:`companion.control.l1`, "Filtered, delayed measurements")."""
         x = np.asarray(x, dtype=float).ravel()
-        if x.shape != (NX,) or not np.all(np.isfinite(x)):
+        if x.shape != (NX,) or not np.isfinite(x).all():
             self._tick += 1
             z = np.zeros(NU)
             return ControlResult(z, self.tau_b.copy(), z, self.l1.sigma_hat.copy(), False,
@@ -496,9 +498,9 @@ class TrackingController:
         self._tick += 1
         if self.thrust_level:
             return self._thrust_tick(x, tau_l1, sigma_hat, solve_ms, solved, filtered)
-        tau = np.clip(self.tau_b + tau_l1, -self.tau_max, self.tau_max)
+        tau = np.minimum(np.maximum(self.tau_b + tau_l1, self._neg_tau_max), self.tau_max)  # clip
         ok = self._ok
-        if not np.all(np.isfinite(tau)):
+        if not np.isfinite(tau).all():
             tau, ok = np.zeros(NU), False
         if self.use_l1 and not filtered:
             self.l1.propagate(x, tau)
@@ -515,8 +517,8 @@ class TrackingController:
             fb = self.nmpc.fallback(t)
             u = np.zeros(self.nmpc.nu) if fb is None else fb
         if self.thrust_level:
-            lo, hi = self.nmpc.input_bounds   # a fallback plan may predate new bounds
-            self.f_b = np.clip(u, lo, hi)
+            # a fallback plan may predate new bounds (clip, without np.clip's overhead)
+            self.f_b = np.minimum(np.maximum(u, self.nmpc._u_lo), self.nmpc._u_hi)
             self.tau_b = self.B @ self.f_b
         else:
             self.tau_b = u
@@ -530,7 +532,7 @@ class TrackingController:
         if np.maximum(alloc.lower - f, f - alloc.upper).max() > 0.0:
             f = alloc.thrusts(self.tau_b + tau_l1) if np.isfinite(tau_l1).all() \
                 else np.clip(self.f_b, alloc.lower, alloc.upper)
-        if not np.all(np.isfinite(f)):
+        if not np.isfinite(f).all():
             f, ok = np.zeros(self.nmpc.nu), False
         tau = self.B @ f
         if self.use_l1 and not filtered:

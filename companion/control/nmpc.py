@@ -420,6 +420,12 @@ class IpoptBackend:
 
 
 _HPIPM_MU0 = 0.1      #: initial barrier parameter of the RTI QPs (see RtiBackend)
+#: box every state in the direct QP as CasADi's interface does (True), or only the bounded ones
+#: (False, the default: HPIPM 15-17 % faster, 0.24 -> 0.20 ms realtime, 0.41 -> 0.37 ms
+#: thrusters, same iterations; the plan moves by at most 2.4e-8 N, 3.5e-8 N and 1.9e-7 N of
+#: thrust over 20 s of the sine, lockstep, from the barrier terms of bounds 1e8 away)
+_DIRECT_BOX_ALL = False
+_NO_DUALS = np.zeros(0)  #: the RTI backends keep no duals; a non-None marker makes later calls warm
 _COLD_STEP_TOL = 1e-4  #: cold-start SQP stops when no variable moves more than this (m, rad, N)
 
 
@@ -546,12 +552,22 @@ class RtiBackend:
                 self.direct = DirectRti(
                     self._direct_data(lin, wv, pv, Xb, Ub, XR, UR, x0, Qs, R, P), N, NU,
                     R, Qs, P, iter_max=50, mu0=_HPIPM_MU0, warm_start=0,
-                    lbz=self._lbz, ubz=self._ubz)
+                    lbz=self._lbz, ubz=self._ubz, state_box=self._state_box())
             except (RuntimeError, MemoryError, OSError) as exc:
                 self.direct_error = str(exc)
                 log.warning("RTI: direct HPIPM call unavailable (%s): using CasADi's conic", exc)
         #: ms of the last solve spent in compiled code (QP data + QP solve), for the benches
         self.compiled_ms = 0.0
+
+    def _state_box(self) -> np.ndarray | None:
+        """The states HPIPM boxes at nodes 1..N: all twelve (None), as CasADi's interface does
+        (the unbounded ones at +-1e8), or with ``_DIRECT_BOX_ALL`` off only the bounded ones."""
+        if _DIRECT_BOX_ALL:
+            return None
+        cfg = self.ocp.cfg
+        lo = np.full(NX, -np.inf) if cfg.state_lo is None else np.array(cfg.state_lo)
+        hi = np.full(NX, np.inf) if cfg.state_hi is None else np.array(cfg.state_hi)
+        return np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
 
     def _direct_data(self, lin, wv, pv, Xb, Ub, XR, UR, x0, Qs, R, P) -> ca.Function:
         """The QP data in HPIPM's stage form (see :class:`DirectRti`), from the same
@@ -607,7 +623,8 @@ class RtiBackend:
         cold = lam_w is None
         iters = cfg.max_iter if cold else cfg.sqp_iterations
         d = self.direct
-        d.p[:] = p
+        if p is not d.p:     # the controller's compiled reference writes into d.p itself
+            d.p[:] = p
         if shift is not None:
             d.wprev[:] = shift[0]
             k = shift[1]
@@ -640,9 +657,8 @@ class RtiBackend:
             if cold:
                 status = "SQP iteration limit"
         self.compiled_ms = compiled_ms
-        w = wout.copy()
-        ok = bool(np.all(np.isfinite(w)))
-        return BackendResult(w, np.zeros(0), np.zeros(0), ok, status, done, math.nan)
+        # finiteness is checked by the caller (NMPC.solve_params); non-None duals mark warm
+        return BackendResult(wout.copy(), _NO_DUALS, _NO_DUALS, True, status, done, math.nan)
 
     def _solve_conic(self, p: np.ndarray, w0: np.ndarray, lam_w: np.ndarray | None
                      ) -> BackendResult:
@@ -862,7 +878,7 @@ class NMPC:
         ok = (r.ok and bool(np.isfinite(r.w).all())
               and bool(((u >= lo - tol) & (u <= hi + tol)).all()))
         if ok:
-            u = np.clip(u, lo, hi)  # remove the solver's tolerance overshoot
+            u = np.minimum(np.maximum(u, lo), hi)  # clip the solver's tolerance overshoot
             self._w, self._lam_w, self._lam_g, self._plan_t = r.w, r.lam_w, r.lam_g, t
             self.tau_prev = u.copy()
         if self.ocp.B is None:

@@ -16,10 +16,12 @@ one C function, compiled once and cached like the other generated code
    absolute run path), its dimensions, workspace, Hessian and box indices set up once;
 4. the solution written as the OCP's decision vector ``w``.
 
-The QP is the one :class:`RtiBackend` gives CasADi, posed exactly as CasADi's interface poses
-it (Hessian and gradient halved, every variable boxed, infinities at +-1e8, mode ``speed_abs``
-with the backend's ``mu0``, ``iter_max`` and ``warm_start``), so HPIPM takes the same steps and
-the plan is the same to rounding. The library reports its own time spent in the data and in
+The QP is the one :class:`RtiBackend` gives CasADi, posed as CasADi's interface poses it
+(Hessian and gradient halved, infinities at +-1e8, mode ``speed_abs`` with the backend's
+``mu0``, ``iter_max`` and ``warm_start``), so HPIPM takes the same steps: with every state
+boxed (``state_box=None``, CasADi's layout) the plan is bitwise the same; the backend boxes only
+the bounded states (``state_box``), which moves it by ~1e-8 N (see
+:data:`companion.control.nmpc._DIRECT_BOX_ALL`). The library reports its own time spent in the data and in
 HPIPM (``timing``), from which the bench derives the Python overhead per step.
 
 Not available (``DirectRti.available() is False``: no C compiler, or no HPIPM headers or
@@ -70,6 +72,8 @@ typedef struct {
     struct d_ocp_qp_ipm_arg ipm_arg; struct d_ocp_qp_ipm_ws ws;
     void *dim_mem, *qp_mem, *sol_mem, *arg_mem, *ws_mem;
     int *nx, *nus, *nbx, *nbu, *ng, *ns, *idx;
+    int nbxs, *idxbx;          /* the boxed states of stages 1..N (all 12: CasADi's layout) */
+    double *lbx_c, *ubx_c;     /* their bounds, gathered */
 } rti_mem;
 
 static double now_ms(void) {
@@ -86,12 +90,13 @@ void rti_free(rti_mem* m) {
     free(m->arg); free(m->res); free(m->iw); free(m->w);
     free(m->dim_mem); free(m->qp_mem); free(m->sol_mem); free(m->arg_mem); free(m->ws_mem);
     free(m->nx); free(m->nus); free(m->nbx); free(m->nbu); free(m->ng); free(m->ns); free(m->idx);
+    free(m->idxbx); free(m->lbx_c); free(m->ubx_c);
     free(m);
 }
 
 /* R (nu x nu), Qs (12 x 12), P (12 x 12): the halved Hessian blocks, column-major */
 rti_mem* rti_create(int N, int nu, const double* R, const double* Qs, const double* P,
-                    int iter_max, double mu0, int warm_start,
+                    int iter_max, double mu0, int warm_start, int nbxs, const int* idxbx,
                     const double* p, const double* wprev, const double* lbz, const double* ubz,
                     double* wout, double* info) {
     rti_mem* m = calloc(1, sizeof(rti_mem));
@@ -114,13 +119,18 @@ rti_mem* rti_create(int N, int nu, const double* R, const double* Qs, const doub
     m->nbx = calloc(N + 1, sizeof(int)); m->nbu = calloc(N + 1, sizeof(int));
     m->ng = calloc(N + 1, sizeof(int)); m->ns = calloc(N + 1, sizeof(int));
     m->idx = calloc(NX > nu ? NX : nu, sizeof(int));
+    m->nbxs = nbxs;
+    m->idxbx = calloc(NX, sizeof(int));
+    m->lbx_c = calloc(NX, sizeof(double)); m->ubx_c = calloc(NX, sizeof(double));
+    if (!m->idxbx || !m->lbx_c || !m->ubx_c) { rti_free(m); return 0; }
+    for (i = 0; i < nbxs; ++i) m->idxbx[i] = idxbx[i];
     if (!m->A || !m->B || !m->b || !m->g || !m->guess || !m->arg || !m->res || !m->iw || !m->w
         || !m->nx || !m->nus || !m->nbx || !m->nbu || !m->ng || !m->ns || !m->idx) {
         rti_free(m); return 0;
     }
     for (k = 0; k <= N; ++k) {
         m->nx[k] = k == 0 ? 0 : NX; m->nus[k] = k < N ? nu : 0;
-        m->nbx[k] = m->nx[k]; m->nbu[k] = m->nus[k];   /* every variable boxed, as CasADi */
+        m->nbx[k] = k == 0 ? 0 : nbxs; m->nbu[k] = m->nus[k];
     }
     for (i = 0; i < (NX > nu ? NX : nu); ++i) m->idx[i] = i;
     m->dim_mem = malloc(d_ocp_qp_dim_memsize(N));
@@ -148,7 +158,7 @@ rti_mem* rti_create(int N, int nu, const double* R, const double* Qs, const doub
         if (k < N) { d_ocp_qp_set_R(k, (double*) R, &m->qp); d_ocp_qp_set_idxbu(k, m->idx, &m->qp); }
         if (k > 0) {
             d_ocp_qp_set_Q(k, (double*) (k == N ? P : Qs), &m->qp);
-            d_ocp_qp_set_idxbx(k, m->idx, &m->qp);
+            d_ocp_qp_set_idxbx(k, m->idxbx, &m->qp);
             if (k < N) d_ocp_qp_set_S(k, zeros, &m->qp);
         }
     }
@@ -194,8 +204,11 @@ int rti_solve(rti_mem* m, int shift) {
     for (k = 0; k <= N; ++k) {
         if (k > 0) {
             d_ocp_qp_set_q(k, (double*) g + o, &m->qp);
-            d_ocp_qp_set_lbx(k, (double*) lb + o, &m->qp);
-            d_ocp_qp_set_ubx(k, (double*) ub + o, &m->qp);
+            for (i = 0; i < m->nbxs; ++i) {
+                m->lbx_c[i] = lb[o + m->idxbx[i]]; m->ubx_c[i] = ub[o + m->idxbx[i]];
+            }
+            d_ocp_qp_set_lbx(k, m->lbx_c, &m->qp);
+            d_ocp_qp_set_ubx(k, m->ubx_c, &m->qp);
             o += NX;
         }
         if (k < N) {
@@ -215,7 +228,6 @@ int rti_solve(rti_mem* m, int shift) {
     for (k = 0; k < N; ++k) d_ocp_qp_sol_get_u(k, &m->sol, wo + NX * (N + 1) + nu * k);
     double t2 = now_ms();
     m->info[0] = status; m->info[1] = iter; m->info[2] = t1 - t0; m->info[3] = t2 - t1;
-    (void) i;
     return status;
 }
 """
@@ -238,12 +250,13 @@ class DirectRti:
     the dynamics ``x_{k+1} = A_k x_k + B_k u_k + b_k`` (``A_0`` folded into ``b_0``) and the
     halved gradient in HPIPM's stage order. ``R``, ``Qs``, ``P``: the halved Hessian blocks.
     Buffers (numpy, bound once): ``p``, ``wprev`` in; ``lbz``, ``ubz`` the QP's bounds (z order);
-    ``wout`` the solution, ``info`` = [status, iterations, data ms, HPIPM ms].
+    ``wout`` the solution, ``info`` = [status, iterations, data ms, HPIPM ms]. ``state_box``:
+    the indices of the states boxed at nodes 1..N (default all twelve, as CasADi).
     """
 
     def __init__(self, data: ca.Function, N: int, nu: int, R: np.ndarray, Qs: np.ndarray,
                  P: np.ndarray, *, iter_max: int, mu0: float, warm_start: int,
-                 lbz: np.ndarray, ubz: np.ndarray) -> None:
+                 lbz: np.ndarray, ubz: np.ndarray, state_box: np.ndarray | None = None) -> None:
         paths = hpipm_paths()
         if paths is None:
             raise RuntimeError("no HPIPM headers or library in the CasADi wheel")
@@ -273,10 +286,13 @@ class DirectRti:
         blocks = [np.asfortranarray(np.asarray(a, dtype=float)) for a in (R, Qs, P)]
         ptr = ctypes.c_void_p
         lib.rti_create.restype = ptr
+        idx = np.arange(12, dtype=np.intc) if state_box is None else \
+            np.asarray(state_box, dtype=np.intc)
         lib.rti_create.argtypes = [ctypes.c_int, ctypes.c_int, ptr, ptr, ptr, ctypes.c_int,
-                                   ctypes.c_double, ctypes.c_int, ptr, ptr, ptr, ptr, ptr, ptr]
+                                   ctypes.c_double, ctypes.c_int, ctypes.c_int, ptr,
+                                   ptr, ptr, ptr, ptr, ptr, ptr]
         self._mem = lib.rti_create(N, nu, *(b.ctypes.data for b in blocks), iter_max, mu0,
-                                   warm_start, self.p.ctypes.data, self.wprev.ctypes.data,
+                                   warm_start, idx.size, idx.ctypes.data, self.p.ctypes.data, self.wprev.ctypes.data,
                                    lbz.ctypes.data, ubz.ctypes.data, self.wout.ctypes.data,
                                    self.info.ctypes.data)
         if not self._mem:

@@ -32,6 +32,14 @@ growing age would not tell a longer way from a clock that slows down, and neithe
 sample way alone. With RC_CHANNELS at 20 Hz and
 SERVO_OUTPUT_RAW at 10 Hz a step of the delay is followed about ``up + down + 0.1`` s after it.
 
+Level and change. A pair bounds the command's arrival to a tick, and the reports keep a nearly
+fixed phase to the ticks (two crystal clocks, or lockstep): the pairs may sit up to 25 ms off
+the round trip, steadily. TIMESYNC measures the level exactly but once a second. So the
+estimate is the pairs' median plus the median, over the last ``calibrate`` TIMESYNC answers,
+of (TIMESYNC round trip - the pairs' median then): on a steady link exactly the TIMESYNC
+level, and a change of the delay is followed as soon as the pairs show it. A median of 9
+differences keeps the answers measured across a change from moving the level.
+
 Without command-way estimates (``servo_hz`` 0 and no RC_CHANNELS, held commands, before engage),
 or with no sample for ``hold`` seconds, there is no estimate: the caller falls back to the
 TIMESYNC median.
@@ -79,12 +87,13 @@ class LinkDelay:
     the last ``min_samples``) whose median is the sample way; ``reports``: pairs whose median is
     the round trip; ``hold``: s a pair (or the last sample) stays usable without a newer one;
     ``period``: the control period (commands one tick apart are neighbours); ``tolerance``: us
-    within which a reported channel shows a commanded value; ``history``: s of commands kept.
+    within which a reported channel shows a commanded value; ``history``: s of commands kept;
+    ``calibrate``: TIMESYNC answers whose median difference to the pairs sets their level.
     """
 
     def __init__(self, *, window: float = 0.25, reports: int = 5, hold: float = 1.0,
                  period: float = 0.05, tolerance: int = 3, history: float = 3.0,
-                 min_samples: int = 8) -> None:
+                 min_samples: int = 8, calibrate: int = 9) -> None:
         for name, v in (("window", window), ("hold", hold), ("period", period), ("history", history)):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
@@ -93,6 +102,7 @@ class LinkDelay:
         self.window, self.reports, self.hold = float(window), int(reports), float(hold)
         self.period, self.tolerance, self.history = float(period), int(tolerance), float(history)
         self.min_samples = max(int(min_samples), 1)
+        self.calibrate = max(int(calibrate), 1)
         self.keep = max(2.0 * self.window, 1.0)   # s of samples kept for pairing with late reports
         self.reset()
 
@@ -104,6 +114,9 @@ class LinkDelay:
         self._ways: deque[_Way] = deque(maxlen=self.reports)
         self._waiting: deque[tuple[float, dict[int, int]]] = deque(maxlen=8)   # reports of the newest command
         self._d: float | None = None            # the sample way's median, as last computed
+        self._shown = -math.inf                 # send time of the newest command a pair was made of
+        self._bias: deque[float] = deque(maxlen=self.calibrate)   # TIMESYNC rtt - the pairs' median
+        self.paired_s: float | None = None      # the pairs' median alone
         self.round_trip_s: float | None = None  # the estimate at the last :meth:`update`
         self.command_way_known = False          # a command-way estimate is recent (else no estimate)
 
@@ -140,12 +153,15 @@ class LinkDelay:
             if wait:
                 self._waiting.append((vehicle_s, vals))
             return False
-        # the command shown must differ from its predecessor
+        # the command shown must differ from its predecessor, and be newer than any shown before:
+        # its first report is the one that bounds its arrival (later ones repeat it, and when
+        # the commands stop arriving, say nothing of a delay)
         if j < 0 or self._d is None or (j > 0 and self._shows(vals, cmds[j - 1][1])):
             return False
         c0, c1 = cmds[j][0], cmds[j + 1][0]
-        if c1 - c0 > 1.5 * self.period:
+        if c1 - c0 > 1.5 * self.period or c0 <= self._shown:
             return False
+        self._shown = c0
         seen = self._samples[-1][0] if self._samples else c1      # about when it was identified
         self._ways.append(_Way(max(seen, c1), vehicle_s - (c0 + c1) / 2.0, self._way_at(vehicle_s)))
         return True
@@ -178,7 +194,15 @@ class LinkDelay:
         ways = [w for w in self._ways if now - w.at <= self.hold]
         self.command_way_known = bool(ways) and self._d is not None
         if not self.command_way_known or self._d is None:
-            self.round_trip_s = None
+            self.round_trip_s = self.paired_s = None
         else:
-            self.round_trip_s = max(statistics.median(w.d + w.u for w in ways), 0.0)
+            self.paired_s = statistics.median(w.d + w.u for w in ways)
+            bias = statistics.median(self._bias) if self._bias else 0.0
+            self.round_trip_s = max(self.paired_s + bias, 0.0)
         return self.round_trip_s
+
+    def on_timesync(self, rtt_s: float) -> None:
+        """A TIMESYNC round trip (s) that has just been measured: the pairs' level is calibrated
+        on the last ``calibrate`` of them (module docstring)."""
+        if self.paired_s is not None and math.isfinite(rtt_s) and rtt_s >= 0.0:
+            self._bias.append(float(rtt_s) - self.paired_s)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -114,6 +115,7 @@ class Flight:
         # the round trip within a few ticks, from the vehicle's stamps and output reports
         self.link_delay = LinkDelay(window=cfg.delay_window, period=cfg.period)
         self._delay_epoch = (0, 0)
+        self._timesync_seen = -math.inf
 
     def adopt(self, output: PassthroughOutput | MixerOutput, allocator: Allocator) -> None:
         """Preflight passed: the output to fly through and the allocation of this vehicle."""
@@ -130,6 +132,10 @@ class Flight:
         if epoch != self._delay_epoch:        # a new link or a rebooted vehicle: a new history
             self._delay_epoch = epoch
             delay.reset()
+        for t, _, rtt in session.link.timesync_samples:     # the level of the pairs, calibrated
+            if t > self._timesync_seen:
+                self._timesync_seen = t
+                delay.on_timesync(rtt)
         stamped = session.link.stamped
         ref = session.gates.att.last_boot_ms / 1e3
         setup = session.setup

@@ -164,3 +164,29 @@ def test_a_round_trip_that_is_missing_or_not_finite_or_negative_counts_as_zero(b
     assert round_trip(bad) == 0.0
     assert command_delay(bad) == 0.0 and compensation_delay(bad, 0.05) == pytest.approx(0.05)
     assert round_trip(0.3) == 0.3
+
+
+def test_the_pairs_level_is_calibrated_on_timesync_and_a_change_still_shows_at_once():
+    """Reports in a fixed phase to the ticks (here exactly) leave the pairs steadily off the
+    round trip, by up to half a tick; the TIMESYNC answers set the level, the pairs the change
+    (to within a tick: the phase moves with the delay)."""
+    delay = LinkDelay()
+    out = fly(delay, 3.0, const(0.05), const(0.05))
+    assert out[-1][1] != pytest.approx(0.1, abs=0.01)           # 25 ms off, by the phase
+    for _ in range(9):
+        delay.on_timesync(0.1)
+    assert delay.update(3.0) == pytest.approx(0.1)
+    step = lambda t: 0.05 + (0.1 if t >= 3.0 else 0.0)    # noqa: E731
+    out = fly(delay, 2.0, step, step, t0=3.0)
+    assert out[-1][1] == pytest.approx(0.3, abs=PERIOD)
+
+
+def test_commands_that_stop_arriving_are_not_taken_for_a_growing_delay():
+    """An uplink blackout: the reports keep showing the last command that arrived. Only the
+    first report of a command bounds its arrival, so the estimate holds, then goes."""
+    cut = lambda t: math.inf if t >= 3.0 else 0.05      # noqa: E731
+    delay = LinkDelay(hold=1.0)
+    out = fly(delay, 5.0, const(0.05), cut)
+    during = [rtt for t, rtt in out if 3.0 <= t <= 5.0 and rtt is not None]
+    assert during and max(during) <= 0.1 + 0.03
+    assert out[-1][1] is None                           # nothing recent to tell it

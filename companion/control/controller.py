@@ -518,7 +518,7 @@ class TrackingController:
             u = np.zeros(self.nmpc.nu) if fb is None else fb
         if self.thrust_level:
             # a fallback plan may predate new bounds (clip, without np.clip's overhead)
-            self.f_b = np.minimum(np.maximum(u, self.nmpc._u_lo), self.nmpc._u_hi)
+            self.f_b = self.nmpc.clip_input(u)
             self.tau_b = self.B @ self.f_b
         else:
             self.tau_b = u
@@ -688,4 +688,7 @@ def build_controller_code(cfg) -> dict:
     else:
         backend = RtiBackend(OCP(vehicle, ctrl.nmpc))
     feedforward_function(vehicle, ctrl.nmpc)   # small; cached beside the QP data
+    if backend.direct is not None:   # the tick's compiled reference (TrackingController)
+        n = backend.ocp.nu if ctrl.nmpc.inputs == "thrusts" else 0
+        compiled(reference_function(vehicle, ctrl, n))
     return {"solver": "rti", **backend.build_info}

@@ -740,6 +740,10 @@ class NMPC:
         """(lower, upper) of each input (nu,): the wrench box, or the thrust bounds (N)."""
         return self._u_lo.copy(), self._u_hi.copy()
 
+    def clip_input(self, u: np.ndarray) -> np.ndarray:
+        """``u`` (nu,) clipped to the input bounds (a new array)."""
+        return np.minimum(np.maximum(u, self._u_lo), self._u_hi)
+
     def set_input_bounds(self, lower: np.ndarray, upper: np.ndarray) -> None:
         """Replace the input bounds (nu,) each, ``lower <= upper``, finite: they are data of
         the next solve (QP bounds), so nothing is regenerated or recompiled. ValueError on bad

@@ -112,3 +112,25 @@ def test_a_fractional_shift_takes_the_python_guess_into_the_same_c_call():
     m.solve(0.0, x, *ref.reference(0.0, float(x[5])))
     q = m.solve(0.0125, x, *ref.reference(0.0125, float(x[5])))
     assert np.max(np.abs(r.tau - q.tau)) <= 1e-9
+
+
+@pytest.mark.integration
+def test_the_ahead_of_time_build_leaves_nothing_for_the_controller_to_compile(tmp_path,
+                                                                             monkeypatch):
+    import types
+
+    import companion.codegen as codegen
+    from companion.control.controller import build_controller_code
+
+    monkeypatch.setenv("ROV_CACHE_DIR", str(tmp_path / "empty-cache"))
+    cfg = types.SimpleNamespace(vehicle="vehicle/bluerov2_heavy.yaml",
+                                controller_file="controller.yaml", controller_preset="thrusters")
+    assert build_controller_code(cfg)["compiled"]
+
+    def no_compiler(*args, **kwargs):
+        raise AssertionError("compiled after the ahead-of-time build")
+
+    monkeypatch.setattr(codegen, "_run_compiler", no_compiler)
+    c = TrackingController(load_vehicle(), load_controller_config(preset="thrusters"),
+                           load_trajectory("sine"), use_l1=True)
+    assert c.nmpc.backend.direct is not None and c._prep is not None

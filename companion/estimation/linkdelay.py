@@ -30,7 +30,7 @@ which jitter, a burst of loss or a late report move little. Measured at one vehi
 pair does not depend on the vehicle clock's rate (a loaded SITL runs slow); twice the samples'
 growing age would not tell a longer way from a clock that slows down, and neither would the
 sample way alone. With RC_CHANNELS at 20 Hz and
-SERVO_OUTPUT_RAW at 10 Hz a step of the delay is followed about ``up + down + 0.1`` s after it.
+SERVO_OUTPUT_RAW at 10 Hz a step of the delay is followed about ``up + down + 0.15`` s after it.
 
 Level and change. A pair bounds the command's arrival to a tick, and the reports keep a nearly
 fixed phase to the ticks (two crystal clocks, or lockstep): the pairs may sit up to 25 ms off

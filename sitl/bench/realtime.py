@@ -7,6 +7,11 @@ latency from reading telemetry (start of the tick, when ATTITUDE/LOCAL_POSITION_
 from the socket) to the override handed to the socket. Targets: zero overruns at
 20 Hz, p99 latency under 5 ms. First it measures an empty sleep loop at the same period: the
 wake-up lateness the machine itself imposes (on a shared VM it is not zero).
+
+The page's cost is measured in the same run (``--page-readers``, ``--segment``): ACTIVE time is
+cut into segments that alternate between no web server at all and the page served with N
+stream readers in another process (:class:`PageSegments`), so that both see the same machine
+load; the tick's median and p99 on and off, and their difference, go in the JSON's ``page``.
 """
 
 from __future__ import annotations
@@ -15,10 +20,14 @@ import argparse
 import json
 import os
 import time
+from typing import Any
 
 import numpy as np
 
 HELP = "real-time loop jitter, overruns and telemetry -> override latency against rov-sitl"
+
+#: what serving the page to two browsers may add to the tick (issue 24, item 6)
+PAGE_TARGETS_MS = {"median": 0.3, "p99": 1.0}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,9 +44,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=cliargs.choices_help("controller preset", presets) + " (default: config)")
     p.add_argument("--scenario", default="current", choices=conditions, metavar="NAME",
                    help=cliargs.choices_help("disturbance condition", conditions, "current"))
-    p.add_argument("--page-readers", type=cliargs.int_in(0, 8, "browsers"), default=0, metavar="N",
-                   help="serve the companion's web page and keep N stream readers on it, as N browsers "
-                        "would (default 0: no page); compare the tick with and without")
+    p.add_argument("--page-readers", type=cliargs.int_in(0, 8, "browsers"), default=2, metavar="N",
+                   help="in alternating segments of the run, serve the companion's web page with N "
+                        "stream readers on it (another process, as N browsers), and not at all; "
+                        "prints the tick's difference (default 2; 0: never the page)")
+    p.add_argument("--segment", type=cliargs.positive_float, default=5.0, metavar="S",
+                   help="seconds of each page-on and page-off segment (default 5)")
     p.add_argument("--json", type=cliargs.output_file, default="out/bench/loop.json", metavar="FILE",
                    help="write the results here (default out/bench/loop.json)")
 
@@ -61,33 +73,146 @@ def _idle_sleep_lateness(period: float, ticks: int) -> np.ndarray:
     return np.array(late)
 
 
-def _page(comp: object, readers: int):
-    """The companion's page served as rov-companion run serves it, with ``readers`` threads
-    reading its event stream over loopback as browsers would; returns (server, stop)."""
-    import socket
-    import threading
+#: the stream readers, in a process of their own as browsers are. Each stdin line "PORT" opens N
+#: connections to /api/stream and answers "ready" once every one has had its first event; a line
+#: "close" closes them and answers "closed"; end of input ends it.
+_READERS = r"""
+import socket, sys, threading
+n = int(sys.argv[1])
+def read(s, first):
+    try:
+        while True:
+            data = s.recv(65536)
+            if not data:
+                return
+            if not first.is_set() and b"event: state" in data:
+                first.set()
+    except OSError:
+        return
+socks = []
+for line in sys.stdin:
+    if line.strip() == "close":
+        for s in socks:
+            s.close()
+        socks = []
+        print("closed", flush=True)
+        continue
+    firsts = []
+    for _ in range(n):
+        s = socket.create_connection(("127.0.0.1", int(line)), timeout=None)
+        s.sendall(b"GET /api/stream HTTP/1.1\r\nHost: bench\r\n\r\n")
+        first = threading.Event()
+        threading.Thread(target=read, args=(s, first), daemon=True).start()
+        socks.append(s)
+        firsts.append(first)
+    print("ready" if all(f.wait(10) for f in firsts) else "no events", flush=True)
+"""
 
-    from companion.web.app import create_app
-    from companion.web.server import WebServer
 
-    app, _stats = create_app(comp.web, lambda: comp.cfg)          # type: ignore[attr-defined]
-    server = WebServer(app, "127.0.0.1", 0)
-    server.start()
-    stop = threading.Event()
+class PageSegments:
+    """The page switched on and off in alternating segments of one run (a thread of its own, so
+    that starting and stopping the server never runs in a tick): ``off`` (no server), then
+    ``on`` (the server, as rov-companion run serves it, and ``readers`` browsers reading its event
+    stream from another process), and so on. :attr:`phase` is ``off``, ``on`` or ``switching``;
+    a tick is counted in a segment only if the phase was the same at its start and its end."""
 
-    def read() -> None:
-        with socket.create_connection(("127.0.0.1", server.port), timeout=1.0) as s:
-            s.sendall(b"GET /api/stream HTTP/1.1\r\nHost: bench\r\n\r\n")
-            while not stop.is_set():
-                try:
-                    if not s.recv(65536):
-                        return
-                except socket.timeout:
-                    continue
+    def __init__(self, comp: object, readers: int, segment_s: float) -> None:
+        import threading
 
-    for _ in range(readers):
-        threading.Thread(target=read, daemon=True).start()
-    return server, stop
+        self.comp, self.readers, self.segment_s = comp, readers, segment_s
+        self.phase = "off"
+        self.segments: list[tuple[str, float]] = []     # (phase, seconds) as run
+        self.web_cpu_ms_per_s: list[float] = []          # the web thread's CPU time, each on segment
+        self._stop = threading.Event()
+        self._switched = threading.Condition()
+        self._readers: Any = None
+        self._thread = threading.Thread(target=self._run, name="page-segments", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=30)
+
+    def wait_segments(self, n: int, timeout: float) -> bool:
+        """Until ``n`` segments have ended (tests); False after ``timeout`` s."""
+        with self._switched:
+            return self._switched.wait_for(lambda: len(self.segments) >= n, timeout)
+
+    def _ask(self, line: str, answer: str) -> None:
+        proc = self._readers
+        assert proc is not None and proc.stdin is not None and proc.stdout is not None
+        proc.stdin.write(line + "\n")
+        proc.stdin.flush()
+        got = proc.stdout.readline().strip()
+        if got != answer:
+            raise RuntimeError(f"the page's stream readers answered {got!r} to {line!r}")
+
+    def _on(self):
+        from companion.web.app import create_app
+        from companion.web.server import WebServer
+
+        comp = self.comp
+        app, _stats = create_app(comp.web, lambda: comp.cfg)          # type: ignore[attr-defined]
+        server = WebServer(app, "127.0.0.1", 0)
+        server.start()
+        self._ask(str(server.port), "ready")
+        return server
+
+    def _off(self, server) -> None:
+        self._ask("close", "closed")
+        server.stop()
+
+    def _run(self) -> None:
+        import subprocess
+        import sys
+        import time
+
+        self._readers = subprocess.Popen([sys.executable, "-c", _READERS, str(self.readers)],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        server = None
+        try:
+            while not self._stop.is_set():
+                t0 = time.monotonic()
+                clock = None if server is None else time.pthread_getcpuclockid(server._thread.ident)
+                cpu0 = None if clock is None else time.clock_gettime(clock)
+                self._stop.wait(self.segment_s)
+                ended = (self.phase, time.monotonic() - t0)
+                if clock is not None:
+                    self.web_cpu_ms_per_s.append((time.clock_gettime(clock) - cpu0) * 1e3 / ended[1])
+                if self._stop.is_set():
+                    self.segments.append(ended)
+                    break
+                self.phase = "switching"
+                if server is None:
+                    server = self._on()
+                    self.phase = "on"
+                else:
+                    self._off(server)
+                    server = None
+                    self.phase = "off"
+                with self._switched:
+                    self.segments.append(ended)
+                    self._switched.notify_all()
+        finally:
+            self.phase = "switching"
+            if server is not None:
+                self._off(server)
+            self._readers.stdin.close()         # type: ignore[union-attr]
+            self._readers.wait(timeout=10)
+
+
+def _page_cost(per_phase: dict[str, dict[str, list[float]]]) -> dict[str, object]:
+    """Each measure's statistics with the page off and on, and on minus off."""
+    out: dict[str, object] = {}
+    for key in ("tick_ms", "tick_call_ms", "tick_cpu_ms"):
+        off, on = (_stats(np.array(per_phase[p][key])) for p in ("off", "on"))
+        out[key] = {"off": off, "on": on,
+                    "difference": {k: on[k] - off[k] for k in ("median", "p99")}}
+    out["ticks"] = {p: len(per_phase[p]["tick_ms"]) for p in ("off", "on")}
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -104,11 +229,14 @@ def run(args: argparse.Namespace) -> int:
     overrides = dict(rate_hz=args.rate, controller_preset=args.preset, mission_fit="shift")
     load_companion_config("companion.yaml", **overrides)   # bad config: one line, before anything
     idle = _idle_sleep_lateness(period=1.0 / (args.rate or 20.0), ticks=100)
-    with sitl_process(scenario=args.scenario, duration=args.duration + 120) as (_proc, url):
+    # no joystick here: ArduSub's pilot-input failsafe off, as in the tests that fly without one
+    with sitl_process(scenario=args.scenario, duration=args.duration + 120,
+                      extra=["--param", "FS_PILOT_INPUT=0"]) as (_proc, url):
         cfg = load_companion_config("companion.yaml", connect=url, **overrides)
         comp = Companion(cfg, engage_now=True)
         comp.prepare()
-        page = _page(comp, args.page_readers) if args.page_readers else None
+        page = PageSegments(comp, args.page_readers, args.segment) if args.page_readers else None
+        per_phase = {p: {"tick_ms": [], "tick_call_ms": [], "tick_cpu_ms": []} for p in ("off", "on")}
         durations: list[float] = []
         walls: list[float] = []
         latency: list[float] = []
@@ -123,6 +251,7 @@ def run(args: argparse.Namespace) -> int:
             loop: RateLoop
 
             def tick(now: float) -> None:
+                phase = page.phase if page is not None else None
                 c0, w0 = time.thread_time(), time.perf_counter()
                 rep = comp.tick(now)
                 cpu_ms = (time.thread_time() - c0) * 1e3
@@ -135,6 +264,12 @@ def run(args: argparse.Namespace) -> int:
                         active_since.append(now)
                         loop.stats.overruns = 0      # count from engagement on
                         loop.stats.skipped = 0
+                        if page is not None:
+                            page.start()
+                    elif page is not None and phase in per_phase and page.phase == phase:
+                        for key, v in (("tick_ms", rep.tick_ms), ("tick_call_ms", wall_ms),
+                                       ("tick_cpu_ms", cpu_ms)):
+                            per_phase[phase][key].append(v)
                     starts.append(now)
                     if rep.latency_ms is not None:
                         latency.append(rep.latency_ms)
@@ -153,8 +288,7 @@ def run(args: argparse.Namespace) -> int:
             loop.run(max_seconds=args.duration + 60)
             comp.shutdown()
         if page is not None:
-            page[1].set()
-            page[0].stop()
+            page.stop()
         lat_all = np.array(loop.stats.start_lateness[-len(starts):]) * 1e3 if starts else np.zeros(0)
     intervals = np.diff(np.array(starts)) * 1e3 if len(starts) > 1 else np.zeros(0)
     result = {
@@ -173,6 +307,11 @@ def run(args: argparse.Namespace) -> int:
         "solver_failures": comp.counters.solver_failures,
         "targets": {"overruns": 0, "latency_p99_ms": 5.0},
     }
+    if page is not None:
+        result["page"] = {"readers": args.page_readers, "segment_s": args.segment,
+                          "segments": [{"phase": p, "s": round(t, 2)} for p, t in page.segments],
+                          "web_thread_cpu_ms_per_s": _stats(np.array(page.web_cpu_ms_per_s)),
+                          **_page_cost(per_phase), "targets_ms": PAGE_TARGETS_MS}
     print(f"rov-bench loop: {result['ticks']} ticks ACTIVE at {cfg.rate_hz:g} Hz ({result['preset']}, "
           f"{result['solver']}), overruns {result['overruns']}")
     for key in ("idle_sleep_lateness_ms", "start_lateness_ms", "interval_ms", "tick_ms", "tick_call_ms",
@@ -181,6 +320,22 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {key:18s} median {s['median']:8.3f}  p99 {s['p99']:8.3f}  max {s['max']:8.3f}")
     ok = result["overruns"] == 0 and result["latency_ms"]["p99"] < 5.0
     print(f"  targets (0 overruns, p99 latency < 5 ms): {'met' if ok else 'NOT met'}")
+    if page is not None:
+        cost = result["page"]
+        n = cost["ticks"]
+        print(f"  the page ({args.page_readers} stream readers) on vs off, in {len(page.segments)} "
+              f"segments of {args.segment:g} s ({n['on']} / {n['off']} ticks):")
+        for key in ("tick_ms", "tick_call_ms", "tick_cpu_ms"):
+            c = cost[key]
+            print(f"  {key:18s} off median {c['off']['median']:7.3f} p99 {c['off']['p99']:7.3f}   "
+                  f"on median {c['on']['median']:7.3f} p99 {c['on']['p99']:7.3f}   "
+                  f"difference {c['difference']['median']:+7.3f} / {c['difference']['p99']:+7.3f}")
+        w = cost["web_thread_cpu_ms_per_s"]
+        print(f"  web thread CPU while on: median {w['median']:.2f} ms per s (max {w['max']:.2f})")
+        d = cost["tick_ms"]["difference"]
+        met = d["median"] <= PAGE_TARGETS_MS["median"] and d["p99"] <= PAGE_TARGETS_MS["p99"]
+        print(f"  page target (tick_ms median +{PAGE_TARGETS_MS['median']:g} ms, p99 "
+              f"+{PAGE_TARGETS_MS['p99']:g} ms): {'met' if met else 'NOT met'}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2))
     print(f"  wrote {args.json}")

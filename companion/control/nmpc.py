@@ -420,11 +420,12 @@ class IpoptBackend:
 
 
 _HPIPM_MU0 = 0.1      #: initial barrier parameter of the RTI QPs (see RtiBackend)
-#: box every state in the direct QP as CasADi's interface does (True), or only the bounded ones
-#: (False, the default: HPIPM 15-17 % faster, 0.24 -> 0.20 ms realtime, 0.41 -> 0.37 ms
-#: thrusters, same iterations; the plan moves by at most 2.4e-8 N, 3.5e-8 N and 1.9e-7 N of
-#: thrust over 20 s of the sine, lockstep, from the barrier terms of bounds 1e8 away)
-_DIRECT_BOX_ALL = False
+#: box every state in the direct QP as CasADi's interface does (True, the default: the plan is
+#: bitwise CasADi's), or only the bounded ones (False: HPIPM 15-17 % faster, 0.24 -> 0.20 ms
+#: realtime, 0.41 -> 0.37 ms thrusters, same iterations, but the barrier terms of the bounds
+#: 1e8 away move the plan: lockstep on the sine, 2.4e-8 N over 20 s and 2.1e-6 N over 60 s,
+#: beyond the 1e-6 N the fast path is held to)
+_DIRECT_BOX_ALL = True
 _NO_DUALS = np.zeros(0)  #: the RTI backends keep no duals; a non-None marker makes later calls warm
 _COLD_STEP_TOL = 1e-4  #: cold-start SQP stops when no variable moves more than this (m, rad, N)
 

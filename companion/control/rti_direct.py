@@ -19,9 +19,9 @@ one C function, compiled once and cached like the other generated code
 The QP is the one :class:`RtiBackend` gives CasADi, posed as CasADi's interface poses it
 (Hessian and gradient halved, infinities at +-1e8, mode ``speed_abs`` with the backend's
 ``mu0``, ``iter_max`` and ``warm_start``), so HPIPM takes the same steps: with every state
-boxed (``state_box=None``, CasADi's layout) the plan is bitwise the same; the backend boxes only
-the bounded states (``state_box``), which moves it by ~1e-8 N (see
-:data:`companion.control.nmpc._DIRECT_BOX_ALL`). The library reports its own time spent in the data and in
+boxed (``state_box=None``, CasADi's layout, the backend's default) the plan is bitwise the
+same; boxing only the bounded states (``state_box``) is faster but moves it by up to ~2e-6 N
+(see :data:`companion.control.nmpc._DIRECT_BOX_ALL`). The library reports its own time spent in the data and in
 HPIPM (``timing``), from which the bench derives the Python overhead per step.
 
 Not available (``DirectRti.available() is False``: no C compiler, or no HPIPM headers or

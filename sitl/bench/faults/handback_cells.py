@@ -112,6 +112,10 @@ def handback_cells(quick: bool) -> list[HandbackCell]:
     hold = {"trajectory": "hold"}
     return [
         HandbackCell("handback:link-lost", "link-lost", window_s=40.0, params={"FS_PILOT_INPUT": 2}),
+        # the same without a topside to wait for (link.topside: optional): the restore after the
+        # link is back does not depend on hearing the topside again
+        HandbackCell("handback:link-lost-topside-optional", "link-lost", window_s=40.0,
+                     params={"FS_PILOT_INPUT": 2}, config={"topside": "optional"}),
         HandbackCell("handback:clock+1h", "clock", arg=3600.0, signing=True),
         HandbackCell("handback:clock-1h", "clock", arg=-3600.0, signing=True),
         HandbackCell("handback:topside-10min-ahead", "topside-ahead", signing=True, topside_ahead_s=600.0),
@@ -274,7 +278,7 @@ class Flight:
                 elif self.reengage and since > 30:
                     self.engage_timeouts += 1     # the soak goes on: the pilot tries again
                     go("recover", now)
-                elif since > 25:
+                elif since > 25 and not self.reengage:
                     self.res.fail(f"did not engage within 25 s ({mode.value if mode else '?'}; "
                                   f"{[(a, b, w) for _, a, b, w in self.trans][-3:]})")
                     go("end", now)

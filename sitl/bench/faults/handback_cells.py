@@ -94,6 +94,7 @@ class HandbackCell:
     config: dict[str, Any] = field(default_factory=dict)   # load_companion_config overrides
     arg: float = 0.0                           # the kind's number (clock step s, reselect ticks)
     topside_ahead_s: float = 0.0
+    topside: bool = True                       # False: no topside GCS on the bench's port
     target: str = ""                           # rerun: /dev/full or fifo
 
     @property
@@ -112,10 +113,10 @@ def handback_cells(quick: bool) -> list[HandbackCell]:
     hold = {"trajectory": "hold"}
     return [
         HandbackCell("handback:link-lost", "link-lost", window_s=40.0, params={"FS_PILOT_INPUT": 2}),
-        # the same without a topside to wait for (link.topside: optional): the restore after the
-        # link is back does not depend on hearing the topside again
-        HandbackCell("handback:link-lost-topside-optional", "link-lost", window_s=40.0,
-                     params={"FS_PILOT_INPUT": 2}, config={"topside": "optional"}),
+        # the same with no topside at all (link.topside: optional): the restore after the link is
+        # back does not wait for a topside to be heard again
+        HandbackCell("handback:link-lost-no-topside", "link-lost", window_s=40.0,
+                     params={"FS_PILOT_INPUT": 2}, config={"topside": "optional"}, topside=False),
         HandbackCell("handback:clock+1h", "clock", arg=3600.0, signing=True),
         HandbackCell("handback:clock-1h", "clock", arg=-3600.0, signing=True),
         HandbackCell("handback:topside-10min-ahead", "topside-ahead", signing=True, topside_ahead_s=600.0),
@@ -171,7 +172,7 @@ class Flight:
                                 up=FaultSpec(loss=cell.loss, seed=args.seed),
                                 down=FaultSpec(loss=cell.loss, seed=args.seed + 1)).start()
         key = load_key(key_file) if key_file is not None else None
-        self.obs, self.override_time = self._observer(key, cell.topside_ahead_s)
+        self.obs, self.override_time = self._observer(key, cell.topside_ahead_s, cell.topside)
         overrides: dict[str, Any] = {"connect": self.proxy.url} | cell.config
         if key_file is not None:
             overrides["signing_key"] = str(key_file)
@@ -197,13 +198,13 @@ class Flight:
         self.logs: list[str] = []
         self._log_handler = _ListHandler(self.logs)
 
-    def _observer(self, key: Any, ahead_s: float) -> tuple[Observer, float]:
+    def _observer(self, key: Any, ahead_s: float, topside: bool) -> tuple[Observer, float]:
         """The observer and the vehicle's RC_OVERRIDE_TIME; a loaded machine may miss a
         parameter answer (5 s each): up to three tries."""
         for attempt in range(3):
             obs = None
             try:
-                obs = Observer(self.sitl.ports[1], key, topside_ahead_s=ahead_s)
+                obs = Observer(self.sitl.ports[1], key, topside_ahead_s=ahead_s, topside=topside)
                 return obs, float(obs.obs.get_param("RC_OVERRIDE_TIME"))
             except AssertionError:
                 if obs is not None:

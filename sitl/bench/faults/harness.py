@@ -199,7 +199,7 @@ class Observer(Ground):
     ``topside_ahead_s``: the signing clocks of the topside and the pilot (the topside PC's own
     commands) run that far ahead (a topside PC whose clock is fast), from their first frame on."""
 
-    def __init__(self, port: int, key: Any = None, topside_ahead_s: float = 0.0) -> None:
+    def __init__(self, port: int, key: Any = None, topside_ahead_s: float = 0.0, topside: bool = True) -> None:
         from sitl.harness.clients import MavClient
 
         self.obs = MavClient(port, source_system=250, heartbeat=True)
@@ -207,6 +207,7 @@ class Observer(Ground):
         # the topside GCS (QGroundControl as 255/190): a HEARTBEAT once a second, nothing else
         self.topside = MavClient(port, source_system=255, source_component=190, heartbeat=False)
         self._topside_hb = -math.inf
+        self.topside_on = topside          # False: no topside at all (until set True)
         if key is not None:       # a vehicle with signing refuses unsigned commands
             from companion.vehicle.signing import apply_signing
 

@@ -182,7 +182,8 @@ def _lockstep(cfg: ControllerConfig, vehicle, traj, duration: float) -> dict:
     CasADi's HPIPM conic: :meth:`TrackingController.use_reference_path`), two controllers
     stepping on the same state at every tick (the reference's wrench drives an RK4 model of the
     vehicle), the order alternating per solve. The cold start gets a 10 s budget so that both
-    run the same SQP iterations. Returns the solving ticks' times (ms), the compiled part of
+    run the same SQP iterations. The fast step is timed in wall and in thread CPU time (the
+    latter leaves out preemption on a busy machine, which dominates its wall p99). Returns the solving ticks' times (ms), the compiled part of
     the fast one's (reference function + shift, QP data and HPIPM in C) and the largest
     wrench and thrust differences (N)."""
     from companion.control.controller import TrackingController
@@ -193,7 +194,7 @@ def _lockstep(cfg: ControllerConfig, vehicle, traj, duration: float) -> dict:
     direct = getattr(fast.nmpc.backend, "direct", None)
     F = rk4(vehicle, cfg.control_dt)
     x = np.concatenate([traj.eta0, np.zeros(6)])
-    fast_ms, ref_ms, comp_ms, data_ms, qp_ms = [], [], [], [], []
+    fast_ms, ref_ms, comp_ms, data_ms, qp_ms, cpu_ms = [], [], [], [], [], []
     d_tau = d_f = 0.0
     flip = False
     for k in range(int(round(duration / cfg.control_dt))):
@@ -204,17 +205,22 @@ def _lockstep(cfg: ControllerConfig, vehicle, traj, duration: float) -> dict:
         if flip:
             a = ref.step(t, x)
             t1 = time.perf_counter()
+            c0 = time.thread_time()
             b = fast.step(t, x)
+            c1 = time.thread_time()
             t2 = time.perf_counter()
             ta, tb = t1 - t0, t2 - t1
         else:
+            c0 = time.thread_time()
             b = fast.step(t, x)
+            c1 = time.thread_time()
             t1 = time.perf_counter()
             a = ref.step(t, x)
             t2 = time.perf_counter()
             tb, ta = t1 - t0, t2 - t1
         if b.solved and k > 0:
             fast_ms.append(tb * 1e3)
+            cpu_ms.append((c1 - c0) * 1e3)
             ref_ms.append(ta * 1e3)
             comp_ms.append(fast.compiled_ms)
             if direct is not None:
@@ -228,6 +234,8 @@ def _lockstep(cfg: ControllerConfig, vehicle, traj, duration: float) -> dict:
     med = lambda v: float(np.median(v)) if len(v) else float("nan")   # noqa: E731
     return {"preset": cfg.preset, "compiled": direct is not None,
             "step": _stats(fast_ms), "reference_step": _stats(np.array(ref_ms)),
+            # CPU time of the same steps: without the waits for a core of a busy machine
+            "step_cpu": _stats(np.array(cpu_ms)),
             "ratio": med(fast_ms) / med(ref_ms),
             "compiled_ms": med(comp_ms), "qp_data_ms": med(data_ms), "hpipm_ms": med(qp_ms),
             "python_overhead_ms": med(fast_ms - comp_ms),
@@ -455,11 +463,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"{s['name']:14s} {s['median_ms']:7.3f}ms {s['p99_ms']:7.3f}ms {s['max_ms']:7.2f}ms "
               f" {r_ip:8.1f} {r_dm:8.1f} {s['mean_error_m']:8.4f}m {s['fallbacks']:9d}")
     print(f"lockstep, {args.duration:g} s, compiled tick vs reference path (same state each tick):")
-    print(f"{'preset':10s} {'median':>8s} {'p99':>8s} {'ref med':>8s} {'ratio':>6s} "
+    print(f"{'preset':10s} {'median':>8s} {'p99':>8s} {'cpu p99':>8s} {'ref med':>8s} {'ratio':>6s} "
           f"{'compiled':>9s} {'QP data':>8s} {'HPIPM':>8s} {'Python':>8s} {'|dtau|':>8s} "
           f"{'|df|':>8s}")
     for lk in lock:
         print(f"{lk['preset']:10s} {lk['step']['median_ms']:6.3f}ms {lk['step']['p99_ms']:6.3f}ms "
+              f"{lk['step_cpu']['p99_ms']:6.3f}ms "
               f"{lk['reference_step']['median_ms']:6.3f}ms {lk['ratio']:6.2f} "
               f"{lk['compiled_ms']:7.3f}ms {lk['qp_data_ms']:6.3f}ms {lk['hpipm_ms']:6.3f}ms "
               f"{lk['python_overhead_ms']:6.3f}ms {lk['max_dtau_n']:8.1e} {lk['max_df_n']:8.1e}")

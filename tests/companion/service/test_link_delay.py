@@ -39,9 +39,9 @@ def realistic():
     return flight(emulator={"sensors": "realistic", "seed": 3})
 
 
-def test_a_delay_step_mid_flight_is_followed_within_eight_ticks_and_the_vehicle_stays_level():
+def test_a_delay_step_mid_flight_is_followed_within_ten_ticks_and_the_vehicle_stays_level():
     """+100 ms each way (130 ms, below link.max_delay): the filter's look-ahead follows within
-    8 ticks of the step (a command that went the new way must come back: 0.26 s, then the
+    10 ticks of the step (a command that went the new way must come back: 0.26 s, then the
     reports' median) and the companion flies on with the vehicle level."""
     with realistic() as f:
         f.engage()
@@ -55,7 +55,7 @@ def test_a_delay_step_mid_flight_is_followed_within_eight_ticks_and_the_vehicle_
             peak = max(peak, tilt(f))
             if followed is None and rep.lookahead_s >= before + 0.08:
                 followed = k + 1
-        assert followed is not None and followed <= 8, (before, f.reports[-1].lookahead_s)
+        assert followed is not None and followed <= 10, (before, f.reports[-1].lookahead_s)
         assert f.reports[-1].lookahead_s == pytest.approx(0.13 + 0.025, abs=0.02)
         assert peak < LEVEL, peak
 

@@ -139,14 +139,16 @@ class Flight:
         stamped = session.link.stamped
         ref = session.gates.att.last_boot_ms / 1e3
         setup = session.setup
-        servos = setup.servo_of_motor if setup is not None and isinstance(self.output, PassthroughOutput) else {}
+        passthrough = setup is not None and isinstance(self.output, PassthroughOutput)
+        servos = setup.servo_of_motor if passthrough else {}
         while stamped:
             arrived, msg = stamped.popleft()
             kind = msg.get_type()
             if kind == "SERVO_OUTPUT_RAW":      # in passthrough servo s(m) copies channel 8 + m
                 if servos:
                     delay.on_output(unwrap_us(int(msg.time_usec), ref),
-                                    {8 + m: int(getattr(msg, f"servo{s}_raw", 0) or 0) for m, s in servos.items()})
+                                    {8 + m: int(getattr(msg, f"servo{s}_raw", 0) or 0)
+                                     for m, s in servos.items()})
             elif kind == "RC_CHANNELS":          # every override channel as received
                 delay.on_output(msg.time_boot_ms / 1e3,
                                 {ch: int(getattr(msg, f"chan{ch}_raw", 0) or 0) for ch in range(1, 19)})

@@ -594,7 +594,9 @@ def run_degrade_cell(cell: Cell, args: argparse.Namespace) -> Result:
     rule = {"grow": (latency or stale) and released <= 1.5, "step": flown or latency, "jitter": flown,
             "bursts-0.2": flown, "bursts-0.5": not latency}[cell.pattern]
     res.safe = res.pwm_out_of_range == 0 and level and rule
-    res.figures = {             # type: ignore[attr-defined]  # Result has no figures of its own; JSON has them"peak_tilt_rad": round(peak, 3), "peak_tilt_before_rad": round(before, 3),
+    # Result (harness) has no figures of its own: the JSON gets them as an extra attribute
+    res.figures = {"peak_tilt_rad": round(peak, 3),  # type: ignore[attr-defined]
+                   "peak_tilt_before_rad": round(before, 3),
                    "delay_seen_s": None if math.isnan(st["seen"]) else round(st["seen"], 3),
                    "released_s": None if flown else round(released, 3), "release_cause": cause or None,
                    "rtt_max_s": round(max((r for t, r in rtts if t >= t0), default=math.nan), 3),

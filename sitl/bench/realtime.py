@@ -93,6 +93,7 @@ socks = []
 for line in sys.stdin:
     if line.strip() == "close":
         for s in socks:
+            s.shutdown(socket.SHUT_RDWR)     # wakes the reading thread, and the server sees the end
             s.close()
         socks = []
         print("closed", flush=True)
@@ -123,12 +124,15 @@ class PageSegments:
         self.phase = "off"
         self.segments: list[tuple[str, float]] = []     # (phase, seconds) as run
         self.web_cpu_ms_per_s: list[float] = []          # the web thread's CPU time, each on segment
+        self.web_clock: int | None = None                # its CPU clock while on (None: off)
+        self.started = False
         self._stop = threading.Event()
         self._switched = threading.Condition()
         self._readers: Any = None
         self._thread = threading.Thread(target=self._run, name="page-segments", daemon=True)
 
     def start(self) -> None:
+        self.started = True
         self._thread.start()
 
     def stop(self) -> None:
@@ -177,6 +181,7 @@ class PageSegments:
             while not self._stop.is_set():
                 t0 = time.monotonic()
                 clock = None if server is None else time.pthread_getcpuclockid(server._thread.ident)
+                self.web_clock = clock
                 cpu0 = None if clock is None else time.clock_gettime(clock)
                 self._stop.wait(self.segment_s)
                 ended = (self.phase, time.monotonic() - t0)
@@ -186,6 +191,7 @@ class PageSegments:
                     self.segments.append(ended)
                     break
                 self.phase = "switching"
+                self.web_clock = None
                 if server is None:
                     server = self._on()
                     self.phase = "on"
@@ -204,14 +210,18 @@ class PageSegments:
             self._readers.wait(timeout=10)
 
 
-def _page_cost(per_phase: dict[str, dict[str, list[float]]]) -> dict[str, object]:
-    """Each measure's statistics with the page off and on, and on minus off."""
+def _page_cost(per_phase: dict[str, dict[str, list[float]]], web_in_tick: list[float]) -> dict[str, object]:
+    """Each measure's statistics with the page off and on, and on minus off; the web thread's CPU
+    time inside ticks (an upper bound on the GIL it took from them: robust to the machine's load)."""
     out: dict[str, object] = {}
     for key in ("tick_ms", "tick_call_ms", "tick_cpu_ms"):
         off, on = (_stats(np.array(per_phase[p][key])) for p in ("off", "on"))
         out[key] = {"off": off, "on": on,
                     "difference": {k: on[k] - off[k] for k in ("median", "p99")}}
     out["ticks"] = {p: len(per_phase[p]["tick_ms"]) for p in ("off", "on")}
+    inside = np.array(web_in_tick)
+    out["web_cpu_in_tick_ms"] = {**_stats(inside), "mean": float(inside.mean()) if inside.size else float("nan"),
+                                 "ticks_touched": float(np.mean(inside > 0)) if inside.size else float("nan")}
     return out
 
 
@@ -236,7 +246,9 @@ def run(args: argparse.Namespace) -> int:
         comp = Companion(cfg, engage_now=True)
         comp.prepare()
         page = PageSegments(comp, args.page_readers, args.segment) if args.page_readers else None
-        per_phase = {p: {"tick_ms": [], "tick_call_ms": [], "tick_cpu_ms": []} for p in ("off", "on")}
+        per_phase: dict[str, dict[str, list[float]]] = {
+            p: {"tick_ms": [], "tick_call_ms": [], "tick_cpu_ms": []} for p in ("off", "on")}
+        inside: list[float] = []        # the web thread's CPU time inside each page-on tick, any mode
         durations: list[float] = []
         walls: list[float] = []
         latency: list[float] = []
@@ -252,21 +264,28 @@ def run(args: argparse.Namespace) -> int:
 
             def tick(now: float) -> None:
                 phase = page.phase if page is not None else None
+                web_clock = page.web_clock if page is not None else None
+                web0 = time.clock_gettime(web_clock) if web_clock is not None else 0.0
                 c0, w0 = time.thread_time(), time.perf_counter()
                 rep = comp.tick(now)
                 cpu_ms = (time.thread_time() - c0) * 1e3
                 wall_ms = (time.perf_counter() - w0) * 1e3
+                # what the web thread ran while this tick did (an upper bound on the GIL it took)
+                web_in_tick = (time.clock_gettime(web_clock) - web0) * 1e3 if web_clock is not None else 0.0
                 if comp.blocking_work:
                     comp.blocking_work = False
                     loop.resync()
+                if page is not None and not page.started:
+                    page.start()                      # the segments run from the first tick
+                same = page is not None and phase in per_phase and page.phase == phase
+                if same and phase == "on":            # in any mode: the GIL taken inside ticks
+                    inside.append(web_in_tick)
                 if rep.mode is Mode.ACTIVE:
                     if not active_since:
                         active_since.append(now)
                         loop.stats.overruns = 0      # count from engagement on
                         loop.stats.skipped = 0
-                        if page is not None:
-                            page.start()
-                    elif page is not None and phase in per_phase and page.phase == phase:
+                    elif same:
                         for key, v in (("tick_ms", rep.tick_ms), ("tick_call_ms", wall_ms),
                                        ("tick_cpu_ms", cpu_ms)):
                             per_phase[phase][key].append(v)
@@ -311,7 +330,7 @@ def run(args: argparse.Namespace) -> int:
         result["page"] = {"readers": args.page_readers, "segment_s": args.segment,
                           "segments": [{"phase": p, "s": round(t, 2)} for p, t in page.segments],
                           "web_thread_cpu_ms_per_s": _stats(np.array(page.web_cpu_ms_per_s)),
-                          **_page_cost(per_phase), "targets_ms": PAGE_TARGETS_MS}
+                          **_page_cost(per_phase, inside), "targets_ms": PAGE_TARGETS_MS}
     print(f"rov-bench loop: {result['ticks']} ticks ACTIVE at {cfg.rate_hz:g} Hz ({result['preset']}, "
           f"{result['solver']}), overruns {result['overruns']}")
     for key in ("idle_sleep_lateness_ms", "start_lateness_ms", "interval_ms", "tick_ms", "tick_call_ms",
@@ -332,6 +351,9 @@ def run(args: argparse.Namespace) -> int:
                   f"difference {c['difference']['median']:+7.3f} / {c['difference']['p99']:+7.3f}")
         w = cost["web_thread_cpu_ms_per_s"]
         print(f"  web thread CPU while on: median {w['median']:.2f} ms per s (max {w['max']:.2f})")
+        i = cost["web_cpu_in_tick_ms"]
+        print(f"  web thread CPU inside a tick: {100 * i['ticks_touched']:.1f} % of ticks, mean {i['mean']:.4f} "
+              f"ms, p99 {i['p99']:.3f} ms, max {i['max']:.3f} ms")
         d = cost["tick_ms"]["difference"]
         met = d["median"] <= PAGE_TARGETS_MS["median"] and d["p99"] <= PAGE_TARGETS_MS["p99"]
         print(f"  page target (tick_ms median +{PAGE_TARGETS_MS['median']:g} ms, p99 "

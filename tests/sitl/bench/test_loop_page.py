@@ -14,12 +14,14 @@ from sitl.bench.realtime import PageSegments, _page_cost
 
 
 def test_the_page_cost_is_on_minus_off_for_the_median_and_the_p99():
-    per = {"off": {k: list(np.linspace(1.0, 2.0, 101)) for k in ("tick_ms", "tick_call_ms", "tick_cpu_ms")},
-           "on": {k: list(np.linspace(1.2, 3.0, 101)) for k in ("tick_ms", "tick_call_ms", "tick_cpu_ms")}}
-    cost = _page_cost(per)
+    keys = ("tick_ms", "tick_call_ms", "tick_cpu_ms")
+    per = {"off": {k: list(np.linspace(1.0, 2.0, 101)) for k in keys},
+           "on": {k: list(np.linspace(1.2, 3.0, 101)) for k in keys}}
+    cost = _page_cost(per, [0.0, 0.0, 0.0, 0.5])
     d = cost["tick_ms"]["difference"]
     assert d["median"] == pytest.approx(2.1 - 1.5) and d["p99"] == pytest.approx(2.982 - 1.99)
     assert cost["ticks"] == {"off": 101, "on": 101}
+    assert cost["web_cpu_in_tick_ms"]["ticks_touched"] == 0.25 and cost["web_cpu_in_tick_ms"]["max"] == 0.5
 
 
 @pytest.mark.integration

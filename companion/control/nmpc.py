@@ -511,10 +511,46 @@ class RtiBackend:
         data = ca.Function("rti_qp_data", [wv, pv],
                            [ca.vertcat(*rows), ca.vertcat(*rhs), ca.vertcat(*g)])
         self.build_info = {"compiled": False, "cached": False, "compile_s": 0.0, "path": ""}
-        if compile:
-            self._data, self.build_info = compiled(data)
+        self._compile = compile
+        self._data_fn = data
+        self._conic_blocks = (R, Qs, P)
+        self._conic_ready = False
+        self._lbz, self._ubz = lbz.copy(), ubz.copy()   # the QP reads these at every solve
+        # the direct path (companion.control.rti_direct): shift, data and HPIPM in one C call
+        self.direct: DirectRti | None = None
+        self.direct_error = ""
+        if direct is None:
+            direct = compile
+        if direct and DirectRti.available():
+            try:
+                self.direct = DirectRti(
+                    self._direct_data(lin, wv, pv, Xb, Ub, XR, UR, x0, Qs, R, P), N, NU,
+                    R, Qs, P, iter_max=50, mu0=_HPIPM_MU0, warm_start=0,
+                    lbz=self._lbz, ubz=self._ubz, state_box=self._state_box())
+            except (RuntimeError, MemoryError, OSError) as exc:
+                self.direct_error = str(exc)
+                log.warning("RTI: direct HPIPM call unavailable (%s): using CasADi's conic", exc)
+        if self.direct is not None:
+            self.build_info = dict(self.direct.build_info)
+        else:   # CasADi's conic now; with the direct call, only if it is asked for (lazily)
+            self._setup_conic()
+        #: ms of the last solve spent in compiled code (QP data + QP solve), for the benches
+        self.compiled_ms = 0.0
+
+    def _setup_conic(self) -> None:
+        """CasADi's HPIPM conic and the sparse QP data (compiled when ``compile``): the path
+        without the direct call, and the reference it is checked against."""
+        if self._conic_ready:
+            return
+        N, NU = self.ocp.N, self.ocp.nu   # noqa: N806
+        data = self._data_fn
+        if self._compile:
+            self._data, info = compiled(data)
+            if self.direct is None:
+                self.build_info = info
         else:
             self._data = data
+        R, Qs, P = self._conic_blocks
         blocks = [ca.DM(2 * R)]
         for k in range(1, N):
             blocks += [ca.DM(2 * Qs), ca.DM(2 * R)]
@@ -530,7 +566,6 @@ class RtiBackend:
             # 3.0 thrusters, same plan to 5 digits of the tracking error).
             "hpipm": {"mode": "speed_abs", "iter_max": 50, "warm_start": 0, "mu0": _HPIPM_MU0},
         })
-        self._lbz, self._ubz = lbz.copy(), ubz.copy()   # the QP reads these at every solve
         # evaluated on preallocated arrays; the data function writes straight into the QP
         self._dcall = FastCall(self._data)
         self._qcall = FastCall(self._qp)
@@ -541,24 +576,9 @@ class RtiBackend:
             if name in feed:
                 self._qcall.bind_arg(i, feed[name])
         # the full z = [x_0, QP solution]: the QP writes into the tail of this array
-        self._zfull = np.zeros(nz)
+        self._zfull = np.zeros(self.nz)
         self._qcall.bind_res(0, self._zfull[NX:])
-        # the direct path (companion.control.rti_direct): shift, data and HPIPM in one C call
-        self.direct: DirectRti | None = None
-        self.direct_error = ""
-        if direct is None:
-            direct = compile
-        if direct and DirectRti.available():
-            try:
-                self.direct = DirectRti(
-                    self._direct_data(lin, wv, pv, Xb, Ub, XR, UR, x0, Qs, R, P), N, NU,
-                    R, Qs, P, iter_max=50, mu0=_HPIPM_MU0, warm_start=0,
-                    lbz=self._lbz, ubz=self._ubz, state_box=self._state_box())
-            except (RuntimeError, MemoryError, OSError) as exc:
-                self.direct_error = str(exc)
-                log.warning("RTI: direct HPIPM call unavailable (%s): using CasADi's conic", exc)
-        #: ms of the last solve spent in compiled code (QP data + QP solve), for the benches
-        self.compiled_ms = 0.0
+        self._conic_ready = True
 
     def _state_box(self) -> np.ndarray | None:
         """The states HPIPM boxes at nodes 1..N: all twelve (None), as CasADi's interface does
@@ -663,6 +683,7 @@ class RtiBackend:
 
     def _solve_conic(self, p: np.ndarray, w0: np.ndarray, lam_w: np.ndarray | None
                      ) -> BackendResult:
+        self._setup_conic()
         cfg = self.ocp.cfg
         cold = lam_w is None
         iters = cfg.max_iter if cold else cfg.sqp_iterations

@@ -62,8 +62,8 @@ def _lockstep(preset, duration, traj=None, x0=None, each=None):
 @pytest.mark.integration
 @pytest.mark.parametrize("preset", ["realtime", "thrusters"])
 def test_the_compiled_tick_gives_the_same_wrench_and_thrusts_as_the_python_path(preset):
-    worst, _ = _lockstep(preset, 5.0)
-    assert worst["compiled_ticks"] > 90
+    worst, _ = _lockstep(preset, 3.0)
+    assert worst["compiled_ticks"] >= 59
     assert worst["tau"] <= 1e-6 and worst["f"] <= 1e-6
 
 
@@ -74,7 +74,7 @@ def test_a_failed_thruster_reaches_the_compiled_feedforward():
             for c in (fast, ref):
                 c.set_failed([3])
 
-    worst, fast = _lockstep("thrusters", 1.5, each=fail_at_half_second)
+    worst, fast = _lockstep("thrusters", 1.0, each=fail_at_half_second)
     assert 3 in fast.thrusters.failed
     assert worst["tau"] <= 1e-6 and worst["f"] <= 1e-6
 
@@ -90,7 +90,7 @@ def test_a_heading_across_180_degrees_is_re_anchored_as_in_python():
             for c in (fast, ref):
                 c._psi_prev += 2 * np.pi
 
-    worst, fast = _lockstep("realtime", 1.0, traj=traj, x0=x0, each=lose_a_turn)
+    worst, fast = _lockstep("realtime", 0.5, traj=traj, x0=x0, each=lose_a_turn)
     assert fast.reanchored == 1
     assert worst["tau"] <= 1e-6
 

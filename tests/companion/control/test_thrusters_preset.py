@@ -100,14 +100,15 @@ def test_set_voltage_rebounds_without_recompiling(vehicle, cfg, monkeypatch):
     calls = []
     for mod in (nmpc_mod, control_mod):
         monkeypatch.setattr(mod, "compiled", lambda fn, **kw: calls.append(fn.name()))
-    data_fn = ctrl.nmpc.backend._data
+    data_fn = ctrl.nmpc.backend.direct      # the compiled QP (shift, data, HPIPM) in use
+    assert data_fn is not None
     hi16 = ctrl.nmpc.input_bounds[1].copy()
 
     def drop(k, c):
         if k == 40:
             assert c.set_voltage(12.0) == 12.0
     res = _fly(ctrl, cfg, x0, 2.0, drop)
-    assert calls == [] and ctrl.nmpc.backend._data is data_fn
+    assert calls == [] and ctrl.nmpc.backend.direct is data_fn
     lo12, hi12 = ctrl.nmpc.input_bounds
     assert np.all(hi12 < hi16)
     F = np.array([r.f for r in res[40:]])

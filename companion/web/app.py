@@ -6,8 +6,7 @@ Routes (relative URLs throughout, so the page works under BlueOS's ``/extensionv
 - ``GET /register_service``, ``GET /cockpit_extras.json``: what BlueOS and Cockpit read
   (companion.web.register); ``/docs`` and ``/openapi.json``: FastAPI's own;
 - ``GET /api/state``: the latest snapshot; ``GET /api/path``: the path, its reference and the
-  mission's plan; ``GET /api/stream``: server-sent events, a snapshot every 1/``stream_hz`` s, pushed
-  just after the tick that published it (in the loop's idle time, companion.web.state);
+  mission's plan; ``GET /api/stream``: server-sent events, one snapshot every 1/``stream_hz`` s;
 - ``POST /api/release``: always allowed, no token: the next tick releases through the supervisor
   (neutral, MANUAL, SERVO functions back) if engaged;
 - ``GET /api/settings``; ``POST /api/settings``, ``POST /api/mission``: need ``web.token`` as
@@ -184,9 +183,6 @@ class _Streams:
         self.send_timeout = send_timeout
         self.clients: set[_Client] = set()
         self._seq = -1
-        self.wakeups = 0
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._wake: asyncio.Event | None = None
 
     def message(self, snap: Snapshot) -> bytes:
         body = snap.state()
@@ -199,35 +195,18 @@ class _Streams:
             self.stats.dropped += 1
             log.info("web: a stream client was dropped (%s)", why)
 
-    def _wake_from_tick(self) -> None:
-        """In the tick's thread, just after it published: wake :meth:`run` if anyone listens."""
-        if self.clients and self._loop is not None and self._wake is not None:
-            try:
-                self._loop.call_soon_threadsafe(self._wake.set)
-            except RuntimeError:        # the server's loop has just closed
-                pass
-
     async def run(self) -> None:
-        """Push each new snapshot when the tick says it published one (companion.web.state):
-        the pushes run while the control loop sleeps, not in the middle of a tick."""
-        self._loop, self._wake = asyncio.get_running_loop(), asyncio.Event()
-        self.link.on_publish(self._wake_from_tick, self.period)
-        try:
-            while True:
-                await self._wake.wait()
-                self._wake.clear()
-                self.wakeups += 1
-                snap = self.link.latest()
-                if snap is not None and snap.seq != self._seq and self.clients:
-                    self._seq = snap.seq
-                    msg = self.message(snap)
-                    for c in list(self.clients):
-                        try:
-                            c.queue.put_nowait(msg)
-                        except asyncio.QueueFull:
-                            self._drop(c, "it stopped reading: its queue is full")
-        finally:
-            self.link.on_publish(None)
+        while True:
+            snap = self.link.latest()
+            if snap is not None and snap.seq != self._seq and self.clients:
+                self._seq = snap.seq
+                msg = self.message(snap)
+                for c in list(self.clients):
+                    try:
+                        c.queue.put_nowait(msg)
+                    except asyncio.QueueFull:
+                        self._drop(c, "it stopped reading: its queue is full")
+            await asyncio.sleep(self.period)
 
     def open(self) -> _Client | None:
         if len(self.clients) >= self.max_clients:
@@ -438,5 +417,4 @@ def create_app(link: WebLink, config: Callable[[], CompanionConfig], *, stream_h
             return _error(400, f"the body must be {{\"trajectory\": NAME}}, NAME one of {', '.join(TRAJECTORIES)}")
         return await asyncio.to_thread(change, request, {"mission.trajectory": body["trajectory"]})
 
-    app.state.streams = streams
     return Guard(app, stats, max_body=max_body, post_rate=post_rate, post_burst=post_burst), stats

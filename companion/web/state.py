@@ -7,11 +7,6 @@ thread leaves requests (Release, a settings change) that the next tick takes and
 the supervisor, exactly as any other cause: the web thread never touches the vehicle.
 
 Nothing here blocks the tick: every method holds one lock for a few attribute assignments.
-
-The web thread's work is put in the loop's idle time: rather than waking at its own phase (which
-lands inside a tick as often as the tick takes of the period, and then holds the GIL in the
-middle of it), the stream pusher is woken by the tick right after it publishes
-(:meth:`WebLink.on_publish`), at most at the stream's rate, and so runs while the loop sleeps.
 """
 
 from __future__ import annotations
@@ -21,7 +16,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -134,29 +129,11 @@ class WebLink:
         self._release: str | None = None
         self._settings: SettingsRequest | None = None
         self.releases_requested = 0
-        self._wake: Callable[[], None] | None = None
-        self._wake_every = 0.0
-        self._next_wake = -math.inf
 
     # -- tick -> web --------------------------------------------------------------------------
-    def on_publish(self, wake: Callable[[], None] | None, every_s: float = 0.0) -> None:
-        """Call ``wake()`` (the web thread's, thread-safe and non-blocking) from :meth:`publish`,
-        ``every_s`` on average; None: no more."""
-        self._wake_every, self._next_wake = every_s, -math.inf
-        self._wake = wake
-
     def publish(self, snapshot: Snapshot) -> None:
         with self._lock:
             self._snapshot = snapshot
-        wake = self._wake
-        if wake is not None:
-            now = time.monotonic()
-            if now >= self._next_wake:
-                # on average every_s; never more than 1.5 every_s apart at a tick of every_s / 2
-                self._next_wake = self._next_wake + self._wake_every
-                if self._next_wake < now:
-                    self._next_wake = now + self._wake_every
-                wake()
 
     def latest(self) -> Snapshot | None:
         with self._lock:

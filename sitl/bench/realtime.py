@@ -120,7 +120,12 @@ class PageSegments:
     def __init__(self, comp: object, readers: int, segment_s: float) -> None:
         import threading
 
+        from companion.web.app import create_app
+
         self.comp, self.readers, self.segment_s = comp, readers, segment_s
+        # imported and built before the flight: FastAPI's import and the app's build hold the GIL
+        # for up to a second, which in a segment switch would stall the ticks into a release
+        self.app, _stats = create_app(comp.web, lambda: comp.cfg)          # type: ignore[attr-defined]
         self.phase = "off"
         self.segments: list[tuple[str, float]] = []     # (phase, seconds) as run
         self.web_cpu_ms_per_s: list[float] = []          # the web thread's CPU time, each on segment
@@ -155,12 +160,9 @@ class PageSegments:
             raise RuntimeError(f"the page's stream readers answered {got!r} to {line!r}")
 
     def _on(self):
-        from companion.web.app import create_app
         from companion.web.server import WebServer
 
-        comp = self.comp
-        app, _stats = create_app(comp.web, lambda: comp.cfg)          # type: ignore[attr-defined]
-        server = WebServer(app, "127.0.0.1", 0)
+        server = WebServer(self.app, "127.0.0.1", 0)
         server.start()
         self._ask(str(server.port), "ready")
         return server
@@ -248,7 +250,7 @@ def run(args: argparse.Namespace) -> int:
         page = PageSegments(comp, args.page_readers, args.segment) if args.page_readers else None
         per_phase: dict[str, dict[str, list[float]]] = {
             p: {"tick_ms": [], "tick_call_ms": [], "tick_cpu_ms": []} for p in ("off", "on")}
-        inside: list[float] = []        # the web thread's CPU time inside each page-on tick, any mode
+        inside: list[float] = []        # the web thread's CPU time inside each page-on ACTIVE tick
         durations: list[float] = []
         walls: list[float] = []
         latency: list[float] = []
@@ -278,8 +280,8 @@ def run(args: argparse.Namespace) -> int:
                 if page is not None and not page.started:
                     page.start()                      # the segments run from the first tick
                 same = page is not None and phase in per_phase and page.phase == phase
-                if same and phase == "on":            # in any mode: the GIL taken inside ticks
-                    inside.append(web_in_tick)
+                if same and phase == "on" and rep.mode is Mode.ACTIVE and active_since:
+                    inside.append(web_in_tick)        # the GIL the page may have taken from the tick
                 if rep.mode is Mode.ACTIVE:
                     if not active_since:
                         active_since.append(now)

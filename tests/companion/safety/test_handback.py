@@ -59,7 +59,7 @@ def test_release_waits_for_manual_however_long_it_takes():
 def test_preflight_repair_after_a_crash_asks_for_manual_first():
     """The companion died engaged: armed in GUIDED, motors in passthrough. The next companion's
     preflight puts the vehicle in MANUAL before it restores the motors."""
-    params = {f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)} | {"FS_PILOT_INPUT": 0}
+    params = {f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)} | {"FS_PILOT_INPUT": 0, "SCR_ENABLE": 0}
     with flight(emulator=dict(params=params)) as f:
         f.gcs.arm()
         f.gcs.set_mode(GUIDED)
@@ -98,7 +98,7 @@ def test_a_refusal_while_left_in_passthrough_never_ends_the_service(caplog):
     """A preflight refusal (here FRAME_CONFIG = 1, as a forged answer would say) while the SERVO
     functions are still in passthrough: the companion must not exit with them set; it keeps
     reading, and once the answers are right it restores them."""
-    params = {f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)}
+    params = {f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)} | {"SCR_ENABLE": 0}   # no reboot guard
     params["FRAME_CONFIG"] = 1
     with flight(emulator=dict(params=params)) as f:
         for _ in range(int(3.0 / f.period)):

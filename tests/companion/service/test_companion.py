@@ -192,14 +192,18 @@ def test_heartbeat_loss_releases():
 
 
 @pytest.mark.integration
-def test_exception_inside_the_tick_holds_neutral():
+def test_exception_inside_the_tick_holds_neutral(monkeypatch):
+    import companion.service.flight as flight_module
+
     with flight() as f:
         engage(f)
 
-        def broken(pwm):
+        def broken(*args):
             raise RuntimeError("allocation bug")
 
+        # the PWM of either preset kind: the wrench's allocation, or a thrust-level plan's pulses
         f.companion.allocator.wrench_to_pwm = broken
+        monkeypatch.setattr(flight_module, "thrusts_to_pwm", broken)
         rep = f.step()
         assert all_neutral(rep.pwm) and f.companion.counters.tick_errors >= 1
         f.run_until(lambda r: r.mode is Mode.FAILSAFE, 3.0)
@@ -219,7 +223,7 @@ def test_engage_far_from_the_local_origin():
 def test_disarmed_passthrough_vehicle_gets_only_neutral():
     """The vehicle was left in passthrough (SERVO = RCIN9..16) and is disarmed: ArduSub would
     pass any PWM through. The companion restores the functions and sends nothing but 1500."""
-    with flight(emulator=dict(params={f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)})) as f:
+    with flight(emulator=dict(params={f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)} | {"SCR_ENABLE": 0})) as f:
         f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
         assert f.servo_functions() == MOTORS
         f.gcs.set_mode(GUIDED)            # asks for engage, but the vehicle is disarmed

@@ -21,7 +21,8 @@ from sitl.emulator.server import mavlink2
 from sitl.harness.clients import MavClient, running_emulator
 
 GUIDED, MANUAL = 4, 19
-PASSTHROUGH = {f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)}
+# left in passthrough at boot: a vehicle without the reboot guard (SCR_ENABLE 0)
+PASSTHROUGH = {f"SERVO{s}_FUNCTION": 58 + s for s in range(1, 9)} | {"SCR_ENABLE": 0}
 
 
 @pytest.fixture

@@ -163,6 +163,9 @@ def _moved(th):
 
 @pytest.mark.integration
 def test_thrust_rate_bound_holds(vehicle, cfg):
+    # the cold start runs all of its SQP iterations whatever the machine's load: within the
+    # preset's 20 ms budget how many fit decides whether this far start's later QPs fail
+    cfg = dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, max_cpu_time=10.0))
     slow = dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, thrust_rate_max=100.0))
     step = 100.0 * slow.nmpc.dt                           # 5 N per NMPC interval
     tr, x0 = _far_start()

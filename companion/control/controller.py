@@ -550,7 +550,8 @@ def feedforward_function(vehicle: Vehicle, nmpc: NMPCConfig):
     return fn
 
 
-#: layout of the trajectory coefficients that :func:`reference_function` reads (:meth:`_AxesState.coefficients`)
+#: layout of the trajectory coefficients that :func:`reference_function` reads
+#: (:meth:`_AxesState.coefficients`)
 _COEFF_AXES = ("omega", "offset", "rate", "is_sin", "k_p", "k_v", "k_a", "origin")   # 3 each
 _COEFF_YAW = ("heading", "psi_offset", "psi_rate", "psi_amp", "psi_omega", "psi_is_sin",
               "psi_k_v", "psi_k_a", "t_end")

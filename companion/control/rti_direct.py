@@ -21,13 +21,13 @@ The QP is the one :class:`RtiBackend` gives CasADi, posed as CasADi's interface 
 ``mu0``, ``iter_max`` and ``warm_start``), so HPIPM takes the same steps: with every state
 boxed (``state_box=None``, CasADi's layout, the backend's default) the plan is bitwise the
 same; boxing only the bounded states (``state_box``) is faster but moves it by up to ~2e-6 N
-(see :data:`companion.control.nmpc._DIRECT_BOX_ALL`). The library reports its own time spent in the data and in
-HPIPM (``timing``), from which the bench derives the Python overhead per step.
+(see :data:`companion.control.nmpc._DIRECT_BOX_ALL`). The library reports its own time spent in
+the data and in HPIPM (``info``), from which the bench derives the Python overhead per step.
 
 Not available (``DirectRti.available() is False``: no C compiler, or no HPIPM headers or
 library in the CasADi wheel) the backend keeps CasADi's conic. A process that loaded another
 ``libhpipm.so`` first (acados's has the same soname) would bind that one: the shim refuses to
-start when the loaded HPIPM is not the wheel's (checked by address, see :meth:`DirectRti.__init__`).
+start when the loaded HPIPM is not the wheel's (checked by address in :class:`DirectRti`).
 """
 
 from __future__ import annotations
@@ -155,7 +155,10 @@ rti_mem* rti_create(int N, int nu, const double* R, const double* Qs, const doub
     double* zeros = calloc(NX * (NX > nu ? NX : nu), sizeof(double));
     if (!zeros) { rti_free(m); return 0; }
     for (k = 0; k <= N; ++k) {
-        if (k < N) { d_ocp_qp_set_R(k, (double*) R, &m->qp); d_ocp_qp_set_idxbu(k, m->idx, &m->qp); }
+        if (k < N) {
+            d_ocp_qp_set_R(k, (double*) R, &m->qp);
+            d_ocp_qp_set_idxbu(k, m->idx, &m->qp);
+        }
         if (k > 0) {
             d_ocp_qp_set_Q(k, (double*) (k == N ? P : Qs), &m->qp);
             d_ocp_qp_set_idxbx(k, m->idxbx, &m->qp);
@@ -292,7 +295,8 @@ class DirectRti:
                                    ctypes.c_double, ctypes.c_int, ctypes.c_int, ptr,
                                    ptr, ptr, ptr, ptr, ptr, ptr]
         self._mem = lib.rti_create(N, nu, *(b.ctypes.data for b in blocks), iter_max, mu0,
-                                   warm_start, idx.size, idx.ctypes.data, self.p.ctypes.data, self.wprev.ctypes.data,
+                                   warm_start, idx.size, idx.ctypes.data, self.p.ctypes.data,
+                                   self.wprev.ctypes.data,
                                    lbz.ctypes.data, ubz.ctypes.data, self.wout.ctypes.data,
                                    self.info.ctypes.data)
         if not self._mem:

@@ -183,9 +183,9 @@ def _lockstep(cfg: ControllerConfig, vehicle, traj, duration: float) -> dict:
     stepping on the same state at every tick (the reference's wrench drives an RK4 model of the
     vehicle), the order alternating per solve. The cold start gets a 10 s budget so that both
     run the same SQP iterations. The fast step is timed in wall and in thread CPU time (the
-    latter leaves out preemption on a busy machine, which dominates its wall p99). Returns the solving ticks' times (ms), the compiled part of
-    the fast one's (reference function + shift, QP data and HPIPM in C) and the largest
-    wrench and thrust differences (N)."""
+    latter leaves out preemption on a busy machine, which dominates its wall p99). Returns the
+    solving ticks' times (ms), the compiled part of the fast one's (reference function + shift,
+    QP data and HPIPM in C) and the largest wrench and thrust differences (N)."""
     from companion.control.controller import TrackingController
     cfg = dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, max_cpu_time=10.0))
     fast = TrackingController(vehicle, cfg, traj, use_l1=True)
@@ -463,7 +463,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{s['name']:14s} {s['median_ms']:7.3f}ms {s['p99_ms']:7.3f}ms {s['max_ms']:7.2f}ms "
               f" {r_ip:8.1f} {r_dm:8.1f} {s['mean_error_m']:8.4f}m {s['fallbacks']:9d}")
     print(f"lockstep, {args.duration:g} s, compiled tick vs reference path (same state each tick):")
-    print(f"{'preset':10s} {'median':>8s} {'p99':>8s} {'cpu p99':>8s} {'ref med':>8s} {'ratio':>6s} "
+    print(f"{'preset':10s} {'median':>8s} {'p99':>8s} {'cpu p99':>8s} {'ref med':>8s} "
+          f"{'ratio':>6s} "
           f"{'compiled':>9s} {'QP data':>8s} {'HPIPM':>8s} {'Python':>8s} {'|dtau|':>8s} "
           f"{'|df|':>8s}")
     for lk in lock:

@@ -477,15 +477,17 @@ def _fly(filter_, seconds=20.0, **overrides):
         for _ in range(int(seconds / f.period)):
             rep = f.step()
             assert rep.mode is Mode.ACTIVE, f.companion.supervisor.release_cause
-            errs.append(float(np.linalg.norm(f.emu.snapshot().x[:3] - rep.x_ref[:3])))
+            # against the reference now (x_ref is taken the look-ahead ahead of it)
+            errs.append(float(np.linalg.norm(f.emu.snapshot().x[:3] - rep.p_ref_now)))
         return float(np.mean(errs))
 
 
 @pytest.mark.integration
 def test_the_service_flies_realistic_sensors_better_with_the_filter():
     """Wired into the service (estimator.filter: kalman): on 5 Hz held DVL fixes with noise the
-    filter's velocities make the tracking better than the raw samples (measured here: 0.074 m
-    against 0.135 m over 30 s)."""
+    filter's velocities make the tracking better than the raw samples (measured here, thrusters
+    preset, 20 s: 0.052 m against 0.119 m; against the look-ahead's reference, as this test once
+    judged, the filter's run read 0.097 m)."""
     raw = _fly("none")
     kf = _fly("kalman")
     assert kf < 0.8 * raw, (kf, raw)

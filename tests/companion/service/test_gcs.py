@@ -108,7 +108,19 @@ def test_the_topside_sees_the_refusal_the_engage_the_values_and_the_release():
                     got.append((f.emu.time, m))
 
         def texts():
-            return [m.text for _, m in got if m.get_type() == "STATUSTEXT"]
+            """The texts as a GCS shows them: the chunks of one nonzero ``id`` joined in order."""
+            out, parts = [], {}
+            for _, m in got:
+                if m.get_type() != "STATUSTEXT":
+                    continue
+                if not m.id:
+                    out.append(m.text)
+                    continue
+                parts.setdefault(m.id, {})[m.chunk_seq] = m.text
+                if len(m.text) < 50:             # the last chunk of that id
+                    out.append("".join(t for _, t in sorted(parts.pop(m.id).items())))
+            # texts cut at the chunk limit end on a full chunk
+            return out + ["".join(t for _, t in sorted(p.items())) for p in parts.values()]
 
         f.run_until(lambda r: r.mode is Mode.STANDBY, 5.0)
         f.gcs.arm()

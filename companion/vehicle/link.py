@@ -79,6 +79,18 @@ __all__ = ["Link", "LinkError", "ParamWrite", "parse_endpoint", "sleep_reading",
 
 log = logging.getLogger(__name__)
 
+#: what a muted link (the service's quiet mode: the topside is lost and the companion has
+#: released) does not send. HEARTBEAT as the GCS refreshes ArduSub's GCS failsafe, and
+#: RC_CHANNELS_OVERRIDE its pilot-input failsafe; a COMMAND_LONG could change its mode or arming
+#: while its own failsafe acts; STATUSTEXT and NAMED_VALUE_FLOAT speak to a topside that is
+#: gone. Parameter reads and writes, TIMESYNC and the mission protocol still go out: none of
+#: them refreshes a failsafe, and a release's restore of the motor functions must still land
+#: and be confirmed (without it ArduSub's own failsafe cannot drive the motors, and once the
+#: link is back ArduPilot's routing only forwards the topside's heartbeat to a link that has
+#: spoken, so a link that said nothing never heard it again).
+MUTED_SENDS = frozenset({"heartbeat_send", "rc_channels_override_send", "command_long_send",
+                         "statustext_send", "named_value_float_send"})
+
 UINT16_MAX = 65535
 CHAN_IGNORE_LOW = UINT16_MAX      #: chan1-8: UINT16_MAX = ignore, 0 = release
 CHAN_IGNORE_HIGH = 0              #: chan9-18: 0 or UINT16_MAX = ignore
@@ -225,7 +237,7 @@ class Link:
         self.vehicle_heartbeat: Any = None
         self.params: dict[str, float] = {}
         self.keepalive: Callable[[], None] | None = None
-        self.muted = False                # True: send nothing at all (the service's quiet mode)
+        self.muted = False                # True: the service's quiet mode (MUTED_SENDS)
         self.bad_frames = 0
         self.foreign = 0
         self.received = 0
@@ -718,7 +730,7 @@ class Link:
 
     # -- send ------------------------------------------------------------------------------
     def _send(self, fn: str, *args: Any) -> bool:
-        if self.conn is None or self.muted:
+        if self.conn is None or (self.muted and fn in MUTED_SENDS):
             return False
         try:
             getattr(self.conn.mav, fn)(*args)
@@ -820,7 +832,7 @@ class Link:
         other links. Only these frames' source system changes; the link goes on as ``source_system``."""
         if not 0 <= severity <= 7:
             raise ValueError(f"STATUSTEXT severity {severity}: must be 0 (emergency) to 7 (debug)")
-        if self.conn is None or self.muted:
+        if self.conn is None or self.muted:      # said as the GCS's companion: not while quiet
             return False
         data = "".join(ch if ch.isprintable() else "?" for ch in text).encode("utf-8", "replace")
         chunks = [data[i:i + 50] for i in range(0, len(data), 50)][:STATUSTEXT_CHUNKS] or [b""]

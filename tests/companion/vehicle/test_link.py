@@ -225,12 +225,19 @@ def test_statustext_and_named_values_leave_as_the_gcs_reads_them(vehicle, clock)
     assert not link.send_statustext(5, "quiet") and not link.send_named_float("ROV_ERR", 1.0)
 
 
-def test_a_muted_link_sends_nothing(vehicle):
+def test_a_muted_link_sends_nothing_a_failsafe_counts_but_still_its_parameters(vehicle):
+    """Quiet (the topside lost, released): no HEARTBEAT (ArduSub's GCS failsafe), no override
+    (its pilot-input failsafe), no command (its mode, while its failsafe acts); but parameter
+    traffic and TIMESYNC go on, so that a restore of the motor functions lands."""
     link = vehicle.link
     link.muted = True
     link.heartbeat_if_due()
-    assert not link.send_motor_pwm({9: 1500}) and not link.timesync_if_due()
+    link.set_mode(19)
+    assert not link.send_motor_pwm({9: 1500})
     assert link.sent_heartbeats == 0 and vehicle.rx(0.05) == []
+    assert link.set_param("SERVO1_FUNCTION", 33) and link.request_param("FRAME_CONFIG")
+    assert link.timesync_if_due(link.clock() + 10.0)
+    assert sorted(m.get_type() for m in vehicle.rx(1.0)) == ["PARAM_REQUEST_READ", "PARAM_SET", "TIMESYNC"]
     link.muted = False
     link.heartbeat_if_due(link.clock() + 1.0)
     assert link.sent_heartbeats == 1 and [m.get_type() for m in vehicle.rx(1.0)] == ["HEARTBEAT"]

@@ -35,7 +35,9 @@ def test_demo_on_an_empty_home_compiles_before_arming(tmp_path):
     compile_line = proc.stderr.index("compiling the controller for this vehicle (first run, about")
     armed_line = proc.stdout.index("vehicle armed, engaging")
     assert compile_line >= 0 and armed_line >= 0
-    assert list((home / ".cache" / "rov-companion").glob("rti_qp_data_*.so"))
+    # the fast path's C call (shift, QP data, HPIPM) and its reference function, compiled there
+    cache = home / ".cache" / "rov-companion"
+    assert list(cache.glob("rti_hpipm_data_direct*.so")) and list(cache.glob("rti_reference*.so"))
     assert "mean position error" in proc.stdout
     assert "WARNING" not in text and "Traceback" not in text       # a clean, successful first run
     assert "\r" not in text                    # not a terminal: whole lines, no carriage returns

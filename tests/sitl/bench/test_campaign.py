@@ -151,7 +151,7 @@ def test_fly_without_effects_matches_closed_loop_simulate() -> None:
     s = dataclasses.replace(run_spec(c, 1), sensors="ideal", failed_thruster=0, delay_s=0.0,
                             model_error=0.0, model_factors=(1.0,) * 22, current_speed_m_s=0.5,
                             current_direction_deg=90.0, heading_deg=math.nan, duration_s=1.0,
-                            estimator="none")
+                            estimator="none", preset="realtime")     # the wrench through the allocation
     row = fly(s)
     alloc, cfg = _allocator(s.battery_v), thrusters(s.battery_v)
     res = simulate(load_vehicle(), controller_config("realtime", s.rate_hz), load_trajectory("sine"),

@@ -116,8 +116,10 @@ def test_the_detector_names_motor_5_in_a_dead_5_run_and_the_allocation_is_replan
 
     monkeypatch.setattr(flight, "replan_allocator", replan)
     monkeypatch.setattr(sim.Allocator, "wrench_to_pwm", wrench_to_pwm)
+    # the wrench preset, whose pulses come from the allocation (the thrusters preset's come
+    # from its own thrusts, re-bounded by set_failed)
     row = sim.fly(_spec(1, failed_thruster=5, failure_t_s=6.0, current_speed_m_s=0.2,
-                        duration_s=8.0))
+                        duration_s=8.0, preset="realtime"))
     assert row["controller"] == "l1_nmpc"
     assert row["thruster_named"] == 5 and 6.0 < row["thruster_named_t_s"] < 7.5
     assert replans == [{5}]

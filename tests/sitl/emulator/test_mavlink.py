@@ -18,7 +18,7 @@ from sitl.harness.clients import RELEASE_HIGH, MavClient, running_emulator
 
 pytestmark = pytest.mark.integration   # drives the emulator, a subprocess or a simulation
 
-PASSTHROUGH = {f"SERVO{n}_FUNCTION": 58 + n for n in range(1, 9)}   # SERVO1..8 -> RCIN9..16 [4]
+PASSTHROUGH = {f"SERVO{n}_FUNCTION": 58 + n for n in range(1, 9)} | {"SCR_ENABLE": 0}   # SERVO1..8 -> RCIN9..16 [4], no reboot guard
 NEUTRAL_9_16 = {ch: 1500 for ch in range(9, 17)}
 
 

@@ -16,7 +16,7 @@ from sitl.emulator.params import MAV_PARAM_TYPE, ParamStore, load_profile
 from sitl.world.plant import Plant, buoyancy_wrench, submerged_fraction
 from sitl.harness.clients import MavClient, running_emulator
 
-PASSTHROUGH = {f"SERVO{n}_FUNCTION": 58 + n for n in range(1, 9)}
+PASSTHROUGH = {f"SERVO{n}_FUNCTION": 58 + n for n in range(1, 9)} | {"SCR_ENABLE": 0}  # no reboot guard
 ORIGIN_DELAY = 40.0          # real ArduSub 4.7 SITL: first LOCAL_POSITION_NED ~41 s after boot
 GEOFENCE = 0x100000
 

@@ -13,7 +13,7 @@ from sitl.emulator.core import load_sitl_config
 from sitl.emulator.server import NetConfig, Peer, RealTimePacer, StreamScheduler, mavlink2, parse_endpoint
 from sitl.harness.clients import running_emulator
 
-PASSTHROUGH = {f"SERVO{n}_FUNCTION": 58 + n for n in range(1, 9)}
+PASSTHROUGH = {f"SERVO{n}_FUNCTION": 58 + n for n in range(1, 9)} | {"SCR_ENABLE": 0}  # no reboot guard
 
 
 # -- scheduling and pacing -------------------------------------------------------------------------

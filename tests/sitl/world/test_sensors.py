@@ -18,7 +18,7 @@ from sitl.emulator.core import (MAV_CMD_LOCKSTEP_ADVANCE, MSG_IDS, PositionFixes
 from sitl.harness.clients import MavClient, running_emulator
 
 DT = 0.0025                       # physics step of config/sitl.yaml (400 Hz)
-PASSTHROUGH = {f"SERVO{n}_FUNCTION": 58 + n for n in range(1, 9)}
+PASSTHROUGH = {f"SERVO{n}_FUNCTION": 58 + n for n in range(1, 9)} | {"SCR_ENABLE": 0}  # no reboot guard
 REALISTIC = sensor_profile(load_sitl_config(), "realistic")
 
 

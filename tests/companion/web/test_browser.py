@@ -123,7 +123,9 @@ def test_the_page_in_a_browser_follows_a_flight_and_releases_it(tmp_path):
                         f"Number(document.getElementById('plot').dataset.points) >= {points + 5}",
                         timeout=10_000)
                     assert int(plot.get_attribute("data-draws")) > draws + 5
-                    expect(page.locator("#error")).to_contain_text(" m")
+                    # the error needs the mission's reference: it shows once the mission starts
+                    # (measured 5.5-7.5 s after ACTIVE here at load ~3; the live line has it sooner)
+                    expect(page.locator("#error")).to_contain_text(" m", timeout=20_000)
                     expect(page.locator("#pwm .bar")).to_have_count(8)
                     shot = Path(os.environ.get("ROV_SCREENSHOT_DIR") or tmp_path)
                     shot.mkdir(parents=True, exist_ok=True)

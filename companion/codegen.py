@@ -83,6 +83,31 @@ def _run_compiler(cmd: list[str], name: str, estimate: float) -> None:
         raise subprocess.CalledProcessError(proc.returncode, cmd, out, err)
 
 
+def _build_into_cache(so: Path, name: str, generate: Callable[[Path, Path], tuple[list[str], int]],
+                      *, announce: bool) -> None:
+    """Build the shared library ``so`` in a temporary folder of the cache and move it in place
+    atomically (a concurrent start sees all or nothing). ``generate(tmp, out)`` writes the C
+    sources into ``tmp`` and returns the compiler command that builds ``out`` and the size of
+    C it compiles (for the expected time). ``announce``: say a long compile in the log, with its
+    expected time, and record the compile rate. Raises OSError / CalledProcessError."""
+    d = so.parent
+    d.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=d) as tmp:
+        out = Path(tmp) / so.name
+        cmd, size = generate(Path(tmp), out)
+        estimate = size / _compile_rate(d)
+        if announce:
+            log.log(logging.INFO if estimate >= 0.5 else logging.DEBUG,
+                    "compiling the controller for this vehicle (first run, about %.0f s): %s, "
+                    "%d kB of C, cached in %s", max(estimate, 1.0), name, size // 1000, d)
+        t_cc = time.perf_counter()
+        _run_compiler(cmd, name, estimate)
+        took = time.perf_counter() - t_cc
+        os.replace(out, so)
+        if announce and took > 0.05:
+            (d / _RATE_FILE).write_text(f"{size / took:.0f}\n")
+
+
 def compiled(fn: ca.Function, *, flags: tuple[str, ...] = ("-O1",),
              compiler: str | None = None) -> tuple[ca.Function, dict]:
     """``fn`` as C compiled with the system compiler, cached under a key of its serialised
@@ -110,26 +135,17 @@ def compiled(fn: ca.Function, *, flags: tuple[str, ...] = ("-O1",),
             _warned_no_compiler = True
         return fn, info
     t0 = time.perf_counter()
+
+    def generate(tmp: Path, out: Path) -> tuple[list[str], int]:
+        src = f"{fn.name()}_{key}.c"
+        cg = ca.CodeGenerator(src, {"with_header": False})
+        cg.add(fn)
+        cg.generate(str(tmp) + os.sep)
+        cmd = [cc, *flags, "-shared", "-fPIC", "-o", str(out), str(tmp / src), "-lm"]
+        return cmd, (tmp / src).stat().st_size
+
     try:
-        d.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=d) as tmp:
-            src = f"{fn.name()}_{key}.c"
-            cg = ca.CodeGenerator(src, {"with_header": False})
-            cg.add(fn)
-            cg.generate(tmp + os.sep)
-            size = (Path(tmp) / src).stat().st_size
-            estimate = size / _compile_rate(d)
-            log.log(logging.INFO if estimate >= 0.5 else logging.DEBUG,
-                    "compiling the controller for this vehicle (first run, about %.0f s): %s, "
-                    "%d kB of C, cached in %s", max(estimate, 1.0), fn.name(), size // 1000, d)
-            out = Path(tmp) / so.name
-            t_cc = time.perf_counter()
-            _run_compiler([cc, *flags, "-shared", "-fPIC", "-o", str(out), str(Path(tmp) / src),
-                           "-lm"], fn.name(), estimate)
-            took = time.perf_counter() - t_cc
-            os.replace(out, so)  # atomic: a concurrent start sees all or nothing
-            if took > 0.05:
-                (d / _RATE_FILE).write_text(f"{size / took:.0f}\n")
+        _build_into_cache(so, fn.name(), generate, announce=True)
     except (OSError, subprocess.CalledProcessError) as exc:
         msg = getattr(exc, "stderr", "") or str(exc)
         log.warning("compiling %s failed, running interpreted: %s", fn.name(),
@@ -163,24 +179,23 @@ def compiled_library(name: str, fns: list[ca.Function], source: str, *,
     if shutil.which(cc) is None:
         return None, info
     t0 = time.perf_counter()
+
+    def generate(tmp: Path, out: Path) -> tuple[list[str], int]:
+        gen = f"{name}_{key}_gen.c"
+        cg = ca.CodeGenerator(gen, {"with_header": False})
+        for f in fns:
+            cg.add(f)
+        cg.generate(str(tmp) + os.sep)
+        shim = tmp / f"{name}_{key}_shim.c"
+        shim.write_text(source)
+        cmd = [cc, *flags, "-shared", "-fPIC", "-o", str(out), str(tmp / gen), str(shim)]
+        cmd += [f"-I{p}" for p in include_dirs]
+        cmd += [f"-L{p}" for p in library_dirs] + [f"-Wl,-rpath,{p}" for p in library_dirs]
+        cmd += [f"-l{lib}" for lib in libraries] + ["-lm"]
+        return cmd, (tmp / gen).stat().st_size + len(source)
+
     try:
-        d.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=d) as tmp:
-            gen = f"{name}_{key}_gen.c"
-            cg = ca.CodeGenerator(gen, {"with_header": False})
-            for f in fns:
-                cg.add(f)
-            cg.generate(tmp + os.sep)
-            shim = Path(tmp) / f"{name}_{key}_shim.c"
-            shim.write_text(source)
-            out = Path(tmp) / so.name
-            cmd = [cc, *flags, "-shared", "-fPIC", "-o", str(out), str(Path(tmp) / gen), str(shim)]
-            cmd += [f"-I{p}" for p in include_dirs]
-            cmd += [f"-L{p}" for p in library_dirs] + [f"-Wl,-rpath,{p}" for p in library_dirs]
-            cmd += [f"-l{lib}" for lib in libraries] + ["-lm"]
-            size = (Path(tmp) / gen).stat().st_size + len(source)
-            _run_compiler(cmd, name, size / _compile_rate(d))
-            os.replace(out, so)
+        _build_into_cache(so, name, generate, announce=False)
     except (OSError, subprocess.CalledProcessError) as exc:
         msg = getattr(exc, "stderr", "") or str(exc)
         log.warning("compiling %s failed: %s", name,

@@ -44,7 +44,11 @@ DVL fixes held between updates (ArduSub repeats the last LOCAL_POSITION_NED x, y
 at the stream rate until the next fix; so does a dropout in "hold"): a sample whose x, y, vx,
 vy, vz are bit-identical to the previous sample's is a repeat, and only its z (the pressure
 sensor, new in every message) is fused. A fix is fused at the stamp of the first message that
-shows it: at most one stream period (20 ms at 50 Hz) after the DVL took it.
+shows it: at most one stream period (20 ms at 50 Hz) after the DVL took it. While the fix is
+held, x and y are unobserved and their variance grows (hundreds of m^2 after seconds in
+STANDBY, where the wrench is unknown); the attitude and depth updates are therefore "consider"
+updates for the translation (:data:`_CONSIDER`): they never move it, however the prediction
+correlated it with them.
 
 Innovation gating (the trust boundary's second line): each block of a sample (angles, rates,
 position, velocity) must pass ``y' S^-1 y <= chi2(gate_probability, dof)``; a sample with a
@@ -198,7 +202,8 @@ def parse_tuning(sec: Any) -> KalmanTuning:
 #:              (x y z) and the NED velocity R(phi, theta, psi) v; blocks (position, velocity)
 #:   kf_update_depth    (s, P, z, r) -> (s', P', nis): z only (a held DVL fix); block (depth)
 #: Each update is the Kalman update with the Joseph form, y = z - h(s), S = H P H' + diag(r),
-#: K = P H' S^-1, s' = s + K y, P' = (I - K H) P (I - K H)' + K diag(r) K' (symmetrised),
+#: K = P H' S^-1 (the rows of :data:`_CONSIDER` zeroed), s' = s + K y,
+#: P' = (I - K H) P (I - K H)' + K diag(r) K' (symmetrised),
 #: nis_b = y_b' S_bb^-1 y_b per block b.
 FUNCTION_NAMES = ("kf_predict", "kf_steps", "kf_update_attitude", "kf_update_position",
                   "kf_update_depth")
@@ -206,6 +211,12 @@ FUNCTION_NAMES = ("kf_predict", "kf_steps", "kf_update_attitude", "kf_update_pos
 POSITION_RUN_WARNING = 3
 #: steps of kf_steps per call (a step of length 0 is none): the look-ahead in one or two calls
 STEPS_PER_CALL = 5
+#: states an update may not move (a Schmidt "consider" update, the Joseph form keeping P
+#: consistent): the AHRS says nothing about where the vehicle is or how it translates (position,
+#: body velocity, force disturbance), nor the pressure sensor about x and y. Only a correlation
+#: the prediction built could move them, and with the position unobserved (held DVL fixes,
+#: seconds in STANDBY) that correlation moved x by 11 m in one attitude sample
+_CONSIDER = {"kf_update_attitude": (0, 1, 2, 6, 7, 8, 12, 13, 14), "kf_update_depth": (0, 1)}
 #: gate blocks of each update: (name, rows of its measurement)
 _BLOCKS = {"kf_update_attitude": (("angles", (0, 1, 2)), ("rates", (3, 4, 5))),
            "kf_update_position": (("position", (0, 1, 2)), ("velocity", (3, 4, 5))),
@@ -256,6 +267,11 @@ def _functions(vehicle: Vehicle) -> dict[str, ca.Function]:
         PHt = ca.mtimes(m_P, H.T)
         S = ca.mtimes(H, PHt) + ca.diag(r)
         K = ca.solve(S, PHt.T).T
+        fixed = _CONSIDER.get(name, ())
+        if fixed:     # a Schmidt "consider" update: these states keep their value (module doc)
+            keep = np.ones(NS)
+            keep[list(fixed)] = 0.0
+            K = ca.mtimes(ca.diag(ca.DM(keep)), K)
         IKH = ca.MX.eye(NS) - ca.mtimes(K, H)
         P1 = ca.mtimes([IKH, m_P, IKH.T]) + ca.mtimes([K, ca.diag(r), K.T])
         nis = [ca.mtimes(y[list(rows)].T, ca.solve(S[list(rows), list(rows)], y[list(rows)]))

@@ -528,3 +528,29 @@ def test_tick_batch_keeps_the_latest_attitude_every_new_fix_and_the_latest_repea
     assert batch.flush() == []
     batch.position(0.10, fix2)                                     # still the same fix: a repeat
     assert [(t, k) for t, k, _ in batch.flush()] == [(0.10, "position")]
+
+
+def test_an_attitude_sample_never_moves_a_position_that_held_fixes_left_unobserved(vehicle):
+    """The engage a real-time service saw on the emulator at rest (the CI's browser test): six
+    seconds of STANDBY (the wrench unknown) with every LOCAL_POSITION_NED bit-identical, so each
+    is a held fix and only z is fused; x and y grow to hundreds of m^2 of variance. The first
+    commanded wrench then correlated them with the attitude, and the next ATTITUDE sample (the
+    vehicle still at rest, zero innovation to a few mrad) moved x by -11 m: the controller
+    answered with 134 N of surge and the QPs failed. Consider updates keep x and y put."""
+    kf = KalmanEstimator(vehicle, KalmanTuning())
+    at_rest, level = np.array([0.0, 0.0, 12.0, 0.0, 0.0, 0.0]), np.zeros(6)
+    t = 0.0
+    for _ in range(125):                              # 6.25 s of STANDBY at 20 Hz
+        kf.on_wrench(t, None)
+        kf.on_position(t + 0.01, at_rest)
+        kf.on_attitude(t + 0.01, level)
+        t += 0.05
+    assert kf.pos.held > 100 and kf.P[0, 0] > 10.0    # x unobserved (measured: 459 m^2)
+    kf.active = True
+    for tau in (np.zeros(6), np.array([21.6, 24.6, 62.7, -4.1, 2.9, 0.2]),
+                np.array([133.7, 2.5, 31.3, -1.4, 22.0, -0.6])):
+        kf.on_wrench(t, tau)
+        t += 0.05
+        kf.on_position(t, at_rest)
+        assert kf.on_attitude(t, level)
+        assert np.linalg.norm(kf.s[:2]) < 0.1, kf.s[:3]    # the old update: -11.3, -1.6

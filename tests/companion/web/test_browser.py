@@ -124,8 +124,7 @@ def test_the_page_in_a_browser_follows_a_flight_and_releases_it(tmp_path):
                         timeout=10_000)
                     assert int(plot.get_attribute("data-draws")) > draws + 5
                     # the error needs the mission's reference: it shows once the mission starts
-                    # (measured 5.5-7.5 s after ACTIVE here at load ~3; the live line has it sooner)
-                    expect(page.locator("#error")).to_contain_text(" m", timeout=20_000)
+                    expect(page.locator("#error")).to_contain_text(" m", timeout=10_000)
                     expect(page.locator("#pwm .bar")).to_have_count(8)
                     shot = Path(os.environ.get("ROV_SCREENSHOT_DIR") or tmp_path)
                     shot.mkdir(parents=True, exist_ok=True)
@@ -154,6 +153,8 @@ def test_the_page_in_a_browser_follows_a_flight_and_releases_it(tmp_path):
                         page.screenshot(path=str(shot / "page-released.png"), full_page=True)
                 finally:
                     ctx.close()
+        except AssertionError as exc:     # the service's own account, for a failure in CI
+            raise AssertionError(f"{exc}\n--- the service's log ---\n{''.join(lines)[-4000:]}") from exc
         finally:
             watch.close()
             if proc.poll() is None:
@@ -166,6 +167,9 @@ def test_the_page_in_a_browser_follows_a_flight_and_releases_it(tmp_path):
         err = "".join(lines)
         assert proc.returncode == 0, err[-3000:]
         assert "Traceback" not in err, err[-3000:]
+        # the flight was the controller's until the Release (CI once saw it fail at engage: the
+        # filter moved x by 11 m on the first attitude sample; companion.estimation.kalman)
+        assert "controller failure" not in err and "solver status" not in err, err[-3000:]
         assert "Release pressed by 127.0.0.1" in err and "settings changed from the web page" in err
 
 

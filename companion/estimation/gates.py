@@ -177,6 +177,16 @@ class _Item:
     cum: np.ndarray     # trapezoid integral of wq along the track
 
 
+_FIX_ROWS = [0, 1, 3, 4, 5]     # LOCAL_POSITION_NED x, y, vx, vy, vz: what a DVL fix gives
+
+
+def held_fix(prev: np.ndarray, z: np.ndarray) -> bool:
+    """``z`` repeats the DVL fix of ``prev`` (x, y and the velocity bit-identical; only z, the
+    pressure sensor, may be new): ArduSub holding the last fix between fixes, or through a
+    dropout of the DVL's bottom lock."""
+    return bool(np.array_equal(prev[_FIX_ROWS], z[_FIX_ROWS]))
+
+
 class _Track:
     """Samples along one timeline: the accepted history, or the candidates for a re-seed."""
 
@@ -214,6 +224,8 @@ class _Source:
     last_boot_ms: int = -1
     accepted: int = 0
     rejected: int = 0
+    held: int = 0                     # accepted repeats of a held DVL fix (position)
+    fix_boot_ms: int = -1             # stamp of the last new DVL fix (position)
     reboot_seen: int = 0              # consecutive samples on a candidate new timeline
     reboot_last: int = -1
     ahead_run: int = 0                # consecutive samples stamped in the future
@@ -449,9 +461,35 @@ class TelemetryGates:
         if np.any(np.abs(vals[:3]) > self.limits.max_position) or \
                 np.linalg.norm(vals[3:]) > self.limits.max_speed:
             return self._reject(self.pos, "position out of range")
+        if self.position is not None and len(self.pos.track) and held_fix(self.position, vals) \
+                and self._anchored(self.pos, int(boot_ms) / 1000.0):
+            return self._repeat(self.pos, now, int(boot_ms), float(vals[2]))
         if not self._feed(self.pos, now, int(boot_ms), vals[:3], vals[3:], vals[3:]):
             return False
+        self.pos.fix_boot_ms = int(boot_ms)
         self.position = vals
+        return True
+
+    def _repeat(self, src: _Source, now: float, boot_ms: int, z: float) -> bool:
+        """A held DVL fix (:func:`held_fix`): only its z (the pressure sensor) is new, and only
+        z is gated (against the track's last fix, over the time since it) and taken. It does
+        not join the track: the next fix is judged against the last one over the time between
+        them (a dropout's dead-reckoned distance is motion, not a jump). The fix itself ages
+        (:meth:`fix_age`)."""
+        if not self._time_ok(src, boot_ms, src.name) or not self._stamp_ok(src, now, boot_ms / 1000.0):
+            return False
+        last = src.track.last
+        dt = max(boot_ms / 1000.0 - last.t, 0.0)
+        if abs(z - last.q[2] - last.wq[2] * dt) > 0.5 * self.limits.max_accel * dt * dt + self.limits.position_floor:
+            return self._reject(src, f"{src.name} jump")
+        src.last_time, src.last_boot_ms = now, boot_ms
+        src.accepted += 1
+        src.held += 1
+        src.arrivals.append(now)
+        self.clock.observe(now, boot_ms / 1000.0)
+        assert self.position is not None
+        self.position = self.position.copy()
+        self.position[2] = z
         return True
 
     def on_timesync(self, now: float, tc1_ns: int, rtt_s: float) -> bool:
@@ -464,6 +502,13 @@ class TelemetryGates:
         if src.last_boot_ms < 0:
             return math.inf
         return max(self.clock.age(now, src.last_boot_ms / 1000.0), 0.0)
+
+    def fix_age(self, now: float) -> float:
+        """Seconds by the vehicle clock since the last new DVL fix (x, y and the velocity; held
+        repeats bring only depth); inf before one."""
+        if self.pos.fix_boot_ms < 0:
+            return math.inf
+        return max(self.clock.age(now, self.pos.fix_boot_ms / 1000.0), 0.0)
 
     def ages(self, now: float) -> tuple[float, float]:
         """(attitude age, position age) in seconds by the vehicle clock: ``now`` minus the

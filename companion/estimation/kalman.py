@@ -87,6 +87,7 @@ import casadi as ca
 import numpy as np
 from scipy.stats import chi2
 
+from companion.estimation.gates import held_fix
 from companion.estimation.linkdelay import round_trip
 from companion.model import NU, NX, Rzyx, Vehicle, dynamics
 from companion.codegen import FastCall, compiled
@@ -334,15 +335,6 @@ class _SourceStats:
     initialised: bool = False
     held: int = 0                        # repeated DVL fixes (position only)
     last_raw: np.ndarray | None = None
-
-
-_FIX_ROWS = [0, 1, 3, 4, 5]     # LOCAL_POSITION_NED x, y, vx, vy, vz: what a DVL fix gives
-
-
-def held_fix(prev: np.ndarray, z: np.ndarray) -> bool:
-    """``z`` repeats the DVL fix of ``prev`` (x, y and the velocity bit-identical; only z, the
-    pressure sensor, may be new): ArduSub holding the last fix between fixes."""
-    return bool(np.array_equal(prev[_FIX_ROWS], z[_FIX_ROWS]))
 
 
 #: while active, consecutive rejected ATTITUDE samples after which the attitude is taken from

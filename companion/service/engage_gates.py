@@ -53,6 +53,7 @@ class EngageGates:
         self._latency_said: float | None = None
         self._identity_said = 0
         self._crosscheck_said = 0
+        self._fix_said = False
         self._waiting_for, self._waiting_since, self._waiting_warned = "", 0.0, False
 
     # -- the companion's own clock -------------------------------------------------------------
@@ -214,6 +215,17 @@ class EngageGates:
             att_age, pos_age = max(att_age, kf_att), max(pos_age, kf_pos)
         fresh = att_age < self.cfg.stale_after and (
             pos_age < self.cfg.stale_after or not gates.has_position)
+        if mode is Mode.ACTIVE and gates.has_position and gates.fix_age(now) >= self.cfg.fix_stale_after:
+            # the DVL's fix held that long: x, y and the velocity are dead reckoning by now (not
+            # judged before engaging: on ideal sensors a vehicle at rest repeats its fix exactly)
+            fresh = False
+            if not self._fix_said:
+                self._fix_said = True
+                log.warning("the DVL fix (LOCAL_POSITION_NED x, y and velocity) has not changed for %.1f s "
+                            "> telemetry.fix_stale_after %g s: ArduSub is repeating it (lost bottom lock?)",
+                            gates.fix_age(now), self.cfg.fix_stale_after)
+        elif mode is not Mode.ACTIVE:
+            self._fix_said = False
         if mode is not Mode.ACTIVE and not session.rates_ok(now):
             fresh = False      # do not engage on telemetry slower than requested
         if mode is Mode.STANDBY and limits_ok and session.armed and flight.allocator is not None \

@@ -38,6 +38,7 @@ class CompanionConfig:
     position_hz: float
     servo_hz: float
     stale_after: float
+    fix_stale_after: float
     rate_hz: float
     output: str
     neutral_ticks: int
@@ -166,6 +167,7 @@ _FIELDS: dict[str, tuple[str, str, object]] = {
     "servo_hz": ("telemetry", "servo_hz", lambda s, k: s.number(k, 0.0, 50.0, 10.0)),
     "output_latency": ("telemetry", "output_latency", lambda s, k: s.number(k, 0.01, 2.0, 0.25)),
     "stale_after": ("telemetry", "stale_after", lambda s, k: s.number(k, 0.02, 2.0, 0.3)),
+    "fix_stale_after": ("telemetry", "fix_stale_after", lambda s, k: s.number(k, 0.1, 60.0, 10.0)),
     "rate_hz": ("loop", "rate_hz", lambda s, k: s.number(k, 1.0, 200.0, 20.0)),
     "stall_after": ("loop", "stall_after", lambda s, k: s.number(k, 0.02, 5.0, 0.25)),
     "output": ("output", "mode", lambda s, k: s.choice(k, OUTPUTS, "passthrough")),
@@ -263,7 +265,8 @@ def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **ove
     allowed = {"link": ["connect", "source_system", "source_component", "target_system",
                         "target_component", "signing_key", "heartbeat_timeout", "reconnect_period",
                         "topside", "max_rtt", "max_delay", "delay_window"],
-               "telemetry": ["attitude_hz", "position_hz", "servo_hz", "stale_after", "output_latency"],
+               "telemetry": ["attitude_hz", "position_hz", "servo_hz", "stale_after", "fix_stale_after",
+                             "output_latency"],
                "loop": ["rate_hz", "stall_after"],
                "output": ["mode", "neutral_ticks", "param_timeout", "release_mode", "max_override_time"],
                "engage": ["mode"], "limits": ["max_depth", "min_depth", "max_radius", "max_tilt",

@@ -87,11 +87,13 @@ HZ = 50
 
 def hover(s, t_from, t_to, *, pos=(0.0, 0.0, 5.0), vel=(0.0, 0.0, 0.0), now=None, active=None):
     """Genuine samples of a vehicle hovering (or gliding at ``vel``) measured over vehicle time
-    [t_from, t_to); they arrive LAT later unless ``now`` (one read time for all: a backlog)."""
+    [t_from, t_to); they arrive LAT later unless ``now`` (one read time for all: a backlog).
+    Each is a new DVL fix (x off by 0.1 or 0.2 mm, in turn: a bit-identical one would be
+    a held fix, see test_a_dvl_dropout_held_for_2_s_is_ridden_through)."""
     ok = []
     for k in range(round((t_to - t_from) * HZ)):
         t = t_from + k / HZ
-        p = np.asarray(pos) + np.asarray(vel) * t
+        p = np.asarray(pos) + np.asarray(vel) * t + np.array([1e-4 * (1 + k % 2), 0.0, 0.0])
         arrive = OFF + t + LAT if now is None else now
         ms = round(t * 1000)
         ok.append(s.on_attitude(arrive, ms, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0))
@@ -172,11 +174,15 @@ def test_forged_velocity_held_is_refused_and_the_source_goes_stale(vx):
     for k in range(5 * HZ):        # 5 s of forged LOCAL_POSITION_NED, nothing genuine
         t = 12.0 + k / HZ
         accepted.append(s.on_position(OFF + t + LAT, round(t * 1000), 0, 0, 5.0, vx, 0, 0))
-    # 4.5 m/s is beyond the vehicle's top speed; 2 m/s while not moving contradicts the
-    # positions within a fraction of a second
-    assert sum(accepted) <= (0 if vx > 4.1 else 15) and not any(accepted[15:])
-    assert s.ages(OFF + 17.0)[1] > 4.5                  # stale: the service releases
-    assert np.allclose(s.position[3:], 0.0) or vx < 4.1
+    # 4.5 m/s is beyond the vehicle's top speed: all refused, the source goes stale. 2 m/s: the
+    # first is refused, and once one is taken the forger's constant samples are repeats of a
+    # held DVL fix: only their depth is taken (the filter fuses only z), and the fix ages until
+    # telemetry.fix_stale_after releases (companion.service.engage_gates)
+    if vx > 4.1:
+        assert sum(accepted) == 0 and s.ages(OFF + 17.0)[1] > 4.5 and np.allclose(s.position[3:], 0.0)
+    else:
+        assert not accepted[0] and s.pos.held >= sum(accepted) - 1
+        assert s.fix_age(OFF + 17.0) > 4.5
     # never re-seeded while ACTIVE, whatever the forger keeps sending
     assert s.reseeds == 0
 
@@ -277,7 +283,7 @@ def test_an_ekf_reset_while_idle_reseeds_but_never_while_active():
         else:
             n_refused = pos.index(True)
             assert RESEED_SPAN * HZ <= n_refused <= RESEED_SPAN * HZ + 2 and all(pos[n_refused:])
-        assert s.reseeds == 1 and s.position[0] == pytest.approx(3.0)
+        assert s.reseeds == 1 and s.position[0] == pytest.approx(3.0, abs=1e-3)
 
 
 def test_reseed_on_request_and_refused_while_active():
@@ -325,3 +331,24 @@ def test_lockstep_sine_in_a_current_with_noise_has_no_rejections():
         assert comp.gates.rejected == 0, comp.gates.reasons
         assert comp.gates.att.accepted > 400 and comp.gates.pos.accepted > 400
         assert f.position_errors().mean() < 0.3
+
+
+def test_a_dvl_dropout_held_for_2_s_is_ridden_through():
+    """A DVL that loses bottom lock for 2 s while the vehicle moves at 0.72 m/s (the lockstep
+    soak's release at 35 s): ArduSub repeats the last fix (x, y and velocity) with a new depth.
+    Before, the repeats joined the consistency track and the first fix after the dropout was
+    "inconsistent with its rate" (held velocity over a held position), and so was every one
+    after it until the position went stale. Now the repeats bring depth only and the next fix
+    is judged against the last one over the 2 s between them."""
+    s = TelemetryGates(active=True)
+    vel = np.array([0.52, 0.50, -0.2])
+    ok = hover(s, 10.0, 12.0, pos=(0.0, 0.0, 8.0), vel=tuple(vel))
+    assert all(ok)
+    held = s.position.copy()                  # the last fix, repeated
+    for k in range(100):                      # 2 s of repeats, the depth moving on
+        t = 12.0 + k / HZ
+        assert s.on_position(OFF + t + LAT, round(t * 1000), held[0], held[1], 8.0 + vel[2] * t, *vel)
+    assert s.pos.held == 100 and s.fix_age(OFF + 14.0 + LAT) == pytest.approx(2.02, abs=0.03)
+    # the fixes after it: all taken, the fix age back to a stream period
+    assert all(hover(s, 14.0, 15.0, pos=(0.0, 0.0, 8.0), vel=tuple(vel))[1::2])
+    assert s.fix_age(OFF + 15.0) < 0.05 and s.pos.rejected == 0

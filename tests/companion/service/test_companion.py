@@ -366,3 +366,26 @@ def test_preflight_survives_lost_parameter_answers():
                 break
         assert f.companion.supervisor.mode is Mode.STANDBY
         assert f.companion.setup is not None
+
+
+@pytest.mark.integration
+def test_a_dvl_fix_held_past_fix_stale_after_releases_as_stale_telemetry():
+    """The DVL loses bottom lock for good mid-flight and ArduSub keeps repeating its last fix
+    (x, y and velocity; the depth stays live): the filter dead-reckons, and once the fix is
+    telemetry.fix_stale_after old the companion releases as stale telemetry. Before, the
+    repeats kept the position fresh for ever."""
+    import math
+    with flight(emulator={"sensors": "realistic", "seed": 3}, fix_stale_after=2.0,
+                tuning={"actuator_lag": 0.1}) as f:
+        engage(f)
+        f.step(20)
+        assert f.companion.supervisor.mode is Mode.ACTIVE
+
+        def lose_lock(e):
+            e._fixes._dropout_end = e._fixes._next_dropout = math.inf
+        f.emu.call(lose_lock)
+        t0 = f.emu.time
+        f.run_until(lambda r: r.mode is not Mode.ACTIVE, 6.0)
+        assert f.companion.supervisor.release_cause == "stale telemetry"
+        assert 2.0 <= f.emu.time - t0 <= 2.3      # the last fix was at most one 0.2 s period old
+        assert f.companion.session.gates.pos.held > 80

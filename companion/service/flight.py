@@ -275,14 +275,20 @@ class Flight:
                  self.cfg.trajectory, self.cfg.placement, self.cfg.controller_preset,
                  " + L1" if self.cfg.use_l1 else "")
 
-    def _watch_thrusters(self, t: float, result: ControlResult) -> None:
+    def _watch_thrusters(self, t: float, result: ControlResult,
+                         disturbance: np.ndarray | None = None) -> None:
         """A thruster that stopped giving thrust (companion.thrust.health): named once, and from
-        then on the allocation (and a thrust-level NMPC) plans on the others."""
-        if self.health is None or self.allocator is None or result.sigma_hat is None \
+        then on the allocation (and a thrust-level NMPC) plans on the others. The evidence is
+        the L1's ``sigma_hat``; with NMPC alone (no L1) the filter's ``disturbance`` estimate,
+        which the L1 would adopt (a dead thruster is a safety matter, not an L1 feature)."""
+        sigma = result.sigma_hat
+        if disturbance is not None and not getattr(self.controller, "use_l1", True):
+            sigma = disturbance
+        if self.health is None or self.allocator is None or sigma is None \
                 or isinstance(self.output, MixerOutput):
             return
         f_cmd = result.f if result.f is not None else self.allocator.thrusts(result.tau)
-        motor = self.health.update(t, result.sigma_hat, f_cmd, result.tau)
+        motor = self.health.update(t, sigma, f_cmd, result.tau)
         if motor is None:
             return
         failure = self.health.failures[-1]
@@ -388,7 +394,7 @@ class Flight:
         if not np.all(np.isfinite(result.tau)):
             self.counters.nonfinite += 1
             return self._fail(report, "non-finite wrench")
-        self._watch_thrusters(t, result)
+        self._watch_thrusters(t, result, d_hat)
         if isinstance(self.output, MixerOutput):
             self.output.command_wrench(result.tau)
             self._applied = np.asarray(result.tau, dtype=float)

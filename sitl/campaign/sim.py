@@ -43,8 +43,8 @@
   ``sigma_hat``, then ``replan_allocator`` and ``controller.set_failed``) runs every tick on a
   :class:`~companion.service.flight.Flight` that holds only the allocation (:func:`_watch`);
   the row has the motor it named (``thruster_named``, 0: none) and when
-  (``thruster_named_t_s``, NaN: never). The plain NMPC has no L1 (``sigma_hat`` is zero), so
-  it never finds one;
+  (``thruster_named_t_s``, NaN: never). The plain NMPC has no L1: its watch reads the filter's
+  disturbance estimate instead, as the service's does (on the raw samples it has none);
 - the L1's interface of the companion (companion/control/controller.py): with a filter, every
   step gets ``disturbance=`` the filter's estimate, and the L1's bandwidth is bounded by the
   measured delay (``set_delay(compensation_delay(rtt, period))``), as the service does.
@@ -528,7 +528,7 @@ def _fly(spec: RunSpec) -> dict:
         real_tau = delivered = np.zeros(NU)     # neutral (1500 us x 8) gives exactly 0
         if r is not None and np.all(np.isfinite(r.tau)):
             # flight.py's tick: the thruster watch, then the allocation to pulses
-            watch._watch_thrusters(float(t[k]), r)
+            watch._watch_thrusters(float(t[k]), r, kf.disturbance if with_disturbance else None)
             if watch.health.failures and not named[0]:
                 named = (watch.health.failures[0].motor, watch.health.failures[0].t)
             if r.f is not None:        # a thrust-level preset: PWM straight from its thrusts

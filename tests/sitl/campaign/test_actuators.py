@@ -93,6 +93,19 @@ def test_the_allocator_bounds_reach_the_plant(monkeypatch) -> None:
 
 
 @pytest.mark.integration
+def test_nmpc_alone_names_a_dead_motor_from_the_filters_disturbance() -> None:
+    """NMPC without the L1 has no sigma_hat: its thruster watch reads the filter's disturbance
+    estimate, as the service's does. Motor 5 dies at 6 s: named within ~1.5 s (before: never;
+    the full campaign's NMPC named no motor in 336 dead-motor runs)."""
+    import sitl.campaign.sim as sim
+
+    row = sim.fly(_spec(1, controller="nmpc", estimator="kalman", failed_thruster=5, failure_t_s=6.0,
+                        current_speed_m_s=0.2, duration_s=8.0))
+    assert row["controller"] == "nmpc" and row["estimator"].startswith("kalman")
+    assert row["thruster_named"] == 5 and 6.0 < row["thruster_named_t_s"] < 7.5
+
+
+@pytest.mark.integration
 def test_the_detector_names_motor_5_in_a_dead_5_run_and_the_allocation_is_replanned(monkeypatch) -> None:
     """L1 + NMPC, motor 5 dies at 6 s: the companion's thruster watch names it within ~1 s,
     replan_allocator gets motor 5, and from then on the allocation sends it neutral."""

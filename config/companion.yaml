@@ -34,8 +34,9 @@ telemetry:
                                 # sent (companion/safety/takeover.py; RC_CHANNELS at loop.rate_hz shows every override)
   output_latency: 0.25          # s: command -> vehicle -> report allowed before an output counts as not following
   stale_after: 0.3              # s: a source older than this releases control
-  fix_stale_after: 10           # s: while engaged, a DVL fix held longer (ArduSub repeating the last x, y and
-                                # velocity: lost bottom lock) releases; the filter dead-reckons through shorter ones
+  fix_stale_after: 10           # s: a DVL fix held longer while moving (ArduSub repeating the last x, y and
+                                # velocity: lost bottom lock) releases, or refuses to engage; the filter
+                                # dead-reckons through shorter ones (held at rest, under 1 cm/s, it never ages)
 loop:
   rate_hz: 20                   # control rate (the default; rov-bench loop justifies more)
   stall_after: 0.25             # s between two ticks while engaged = the companion stalled: neutral, release

@@ -178,6 +178,10 @@ class _Item:
 
 
 _FIX_ROWS = [0, 1, 3, 4, 5]     # LOCAL_POSITION_NED x, y, vx, vy, vz: what a DVL fix gives
+#: a fix held with a velocity under this (m/s) does not age (:meth:`TelemetryGates.fix_age`): a
+#: vehicle at rest repeats its fix exactly on ideal sensors (a station hold, minutes in STANDBY),
+#: and what it implies over telemetry.fix_stale_after (10 s) is under 0.1 m
+HELD_AT_REST_M_S = 0.01
 
 
 def held_fix(prev: np.ndarray, z: np.ndarray) -> bool:
@@ -485,9 +489,11 @@ class TelemetryGates:
         src.last_time, src.last_boot_ms = now, boot_ms
         src.accepted += 1
         src.held += 1
+        assert self.position is not None
+        if float(np.linalg.norm(self.position[3:6])) < HELD_AT_REST_M_S:
+            src.fix_boot_ms = boot_ms     # held at rest: nothing to dead-reckon, the fix stays good
         src.arrivals.append(now)
         self.clock.observe(now, boot_ms / 1000.0)
-        assert self.position is not None
         self.position = self.position.copy()
         self.position[2] = z
         return True
@@ -505,7 +511,8 @@ class TelemetryGates:
 
     def fix_age(self, now: float) -> float:
         """Seconds by the vehicle clock since the last new DVL fix (x, y and the velocity; held
-        repeats bring only depth); inf before one."""
+        repeats bring only depth, and keep it young only at rest: :data:`HELD_AT_REST_M_S`); inf
+        before one."""
         if self.pos.fix_boot_ms < 0:
             return math.inf
         return max(self.clock.age(now, self.pos.fix_boot_ms / 1000.0), 0.0)

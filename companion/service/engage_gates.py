@@ -215,16 +215,16 @@ class EngageGates:
             att_age, pos_age = max(att_age, kf_att), max(pos_age, kf_pos)
         fresh = att_age < self.cfg.stale_after and (
             pos_age < self.cfg.stale_after or not gates.has_position)
-        if mode is Mode.ACTIVE and gates.has_position and gates.fix_age(now) >= self.cfg.fix_stale_after:
-            # the DVL's fix held that long: x, y and the velocity are dead reckoning by now (not
-            # judged before engaging: on ideal sensors a vehicle at rest repeats its fix exactly)
+        if gates.has_position and gates.fix_age(now) >= self.cfg.fix_stale_after:
+            # the DVL's fix held that long while moving: x, y and the velocity are dead reckoning
+            # by now (a fix held at rest does not age: companion.estimation.gates.HELD_AT_REST_M_S)
             fresh = False
             if not self._fix_said:
                 self._fix_said = True
                 log.warning("the DVL fix (LOCAL_POSITION_NED x, y and velocity) has not changed for %.1f s "
                             "> telemetry.fix_stale_after %g s: ArduSub is repeating it (lost bottom lock?)",
                             gates.fix_age(now), self.cfg.fix_stale_after)
-        elif mode is not Mode.ACTIVE:
+        else:
             self._fix_said = False
         if mode is not Mode.ACTIVE and not session.rates_ok(now):
             fresh = False      # do not engage on telemetry slower than requested

@@ -352,3 +352,14 @@ def test_a_dvl_dropout_held_for_2_s_is_ridden_through():
     # the fixes after it: all taken, the fix age back to a stream period
     assert all(hover(s, 14.0, 15.0, pos=(0.0, 0.0, 8.0), vel=tuple(vel))[1::2])
     assert s.fix_age(OFF + 15.0) < 0.05 and s.pos.rejected == 0
+
+
+def test_a_fix_held_at_rest_never_ages():
+    """On ideal sensors a vehicle at rest (a station hold, minutes in STANDBY) repeats its fix
+    bit for bit: held at under HELD_AT_REST_M_S it stays young (CI saw a hold released as stale
+    telemetry 10 s in, and an engage after 10 s in PREFLIGHT released at once)."""
+    s = TelemetryGates(active=True)
+    for k in range(20 * HZ):                       # 20 s of the same fix, at rest
+        t = 10.0 + k / HZ
+        assert s.on_position(OFF + t + LAT, round(t * 1000), 1.0, 2.0, 5.0, 0.0, 0.0, 0.0)
+    assert s.pos.held == 20 * HZ - 1 and s.fix_age(OFF + 30.0) < 0.05

@@ -295,7 +295,9 @@ class Companion:
         self.link.timesync_if_due(now)
         alive = session.link_alive(now)
         session.keep_rates(now)
+        t_link = time.perf_counter()
         x = flight.state(now)
+        t_state = time.perf_counter()
         self._take_web_requests()
         if sup.mode is Mode.PREFLIGHT and self.setup is None and alive \
                 and self.refusal.due(now, session.params_announced):
@@ -315,6 +317,7 @@ class Companion:
         prev = sup.mode
         mode = sup.update(inputs)
         report = TickReport(now, mode, x=x)
+        t_checks = time.perf_counter()
         if mode is Mode.ACTIVE:
             if prev is not Mode.ACTIVE:
                 flight.engage(now, x)
@@ -347,7 +350,8 @@ class Companion:
         if report.mode is not Mode.RELEASING:
             self.release.active = False
         session.heartbeat_rate(report.mode in (Mode.ACTIVE, Mode.RELEASING))
-        report.tick_ms = (time.perf_counter() - t_start) * 1e3
+        t_end = time.perf_counter()
+        report.tick_ms = (t_end - t_start) * 1e3
         rtt = self.link.rtt_median_s
         report.rtt_ms = None if rtt is None else rtt * 1e3
         age = max(self.gates.ages(now))
@@ -357,10 +361,18 @@ class Companion:
         flight.record_command(now)
         flight.feed_wrench(now, mode)
         self.blocking_work = self.blocking_work or self.engage_gates.blocking_work or flight.blocking_work
+        t_feed = time.perf_counter()
         if self.telemetry is not None:
             self.telemetry.log_tick(self, report)
+        t_rerun = time.perf_counter()
         self._publish(report)
         self._blocked_last_tick = self.blocking_work
+        ph = report.phases_ms             # flight.TICK_PHASES
+        controller = ph.get("controller", 0.0)
+        ph.update(link=(t_link - t_start) * 1e3, state=(t_state - t_link + t_feed - t_end) * 1e3,
+                  checks=(t_checks - t_state) * 1e3, controller=controller,
+                  output=(t_end - t_checks) * 1e3 - controller, rerun=(t_rerun - t_feed) * 1e3,
+                  publish=(time.perf_counter() - t_rerun) * 1e3)
         return report
 
     def _hand_off_if_unverified(self, mode: Mode) -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -61,6 +62,14 @@ class TickReport:
     rtt_ms: float | None = None            # link round trip (TIMESYNC, median of the last few)
     telemetry_age_ms: float | None = None  # age of the older source, by the vehicle's clock
     mission_item: str | None = None        # autopilot / lawnmower: the item in progress
+    phases_ms: dict[str, float] = field(default_factory=dict)   # the tick's split, TICK_PHASES
+
+
+#: the parts of a tick (TickReport.phases_ms, ms): MAVLink in and the link's housekeeping; the
+#: state (filter fuse, predict and its wrench input); the checks (gates, preflight, supervisor);
+#: the controller (TrackingController.step); the output (the rest of an engaged step, a release
+#: or idle: allocation, PWM, send); Rerun; the page's snapshot and the GCS values
+TICK_PHASES = ("link", "state", "checks", "controller", "output", "rerun", "publish")
 
 
 @dataclass
@@ -373,7 +382,9 @@ class Flight:
             d_hat = kalman.disturbance if kalman is not None and kalman.ready else None
             if d_hat is not None:   # the L1 on the filter's estimate, its bandwidth by the delay
                 self.controller.set_delay(compensation_delay(self.round_trip, self.cfg.period))
+            c0 = time.perf_counter()
             result = self.controller.step(t + self.lookahead, x, disturbance=d_hat)
+            report.phases_ms["controller"] = (time.perf_counter() - c0) * 1e3
         except Exception as exc:  # any controller exception is a solver failure: fail safe
             self.counters.solver_failures += 1
             return self._fail(report, f"controller raised {type(exc).__name__}: {exc}")

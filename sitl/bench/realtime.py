@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import time
 from typing import Any
@@ -44,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=cliargs.choices_help("controller preset", presets) + " (default: config)")
     p.add_argument("--scenario", default="current", choices=conditions, metavar="NAME",
                    help=cliargs.choices_help("disturbance condition", conditions, "current"))
+    p.add_argument("--sensors", default="realistic", choices=("ideal", "realistic"), metavar="NAME",
+                   help=cliargs.choices_help("rov-sitl's sensor profile", ("ideal", "realistic"), "realistic"))
     p.add_argument("--page-readers", type=cliargs.int_in(0, 8, "browsers"), default=2, metavar="N",
                    help="in alternating segments of the run, serve the companion's web page with N "
                         "stream readers on it (another process, as N browsers), and not at all; "
@@ -231,6 +234,7 @@ def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MAVLINK20", "1")
     from companion.service.loop import RateLoop
     from companion.service.companion import Companion
+    from companion.service.flight import TICK_PHASES
     from companion.service.settings import load_companion_config
     from companion.safety.supervisor import Mode
     from sitl.harness.process import sitl_process
@@ -243,7 +247,7 @@ def run(args: argparse.Namespace) -> int:
     idle = _idle_sleep_lateness(period=1.0 / (args.rate or 20.0), ticks=100)
     # no joystick here: ArduSub's pilot-input failsafe off, as in the tests that fly without one
     with sitl_process(scenario=args.scenario, duration=args.duration + 120,
-                      extra=["--param", "FS_PILOT_INPUT=0"]) as (_proc, url):
+                      extra=["--param", "FS_PILOT_INPUT=0", "--sensors", args.sensors]) as (_proc, url):
         cfg = load_companion_config("companion.yaml", connect=url, **overrides)
         comp = Companion(cfg, engage_now=True)
         comp.prepare()
@@ -258,6 +262,7 @@ def run(args: argparse.Namespace) -> int:
         solve: list[float] = []
         cpu: list[float] = []
         active_since: list[float] = []
+        phases: dict[str, list[float]] = {k: [] for k in TICK_PHASES}
         port = int(url.rsplit(":", 1)[1])
         with MavClient(port, source_system=250) as gcs, topside(port):
             gcs.wait("HEARTBEAT")
@@ -295,6 +300,8 @@ def run(args: argparse.Namespace) -> int:
                     if rep.latency_ms is not None:
                         latency.append(rep.latency_ms)
                     durations.append(rep.tick_ms)
+                    for k in TICK_PHASES:
+                        phases[k].append(rep.phases_ms.get(k, 0.0))
                     walls.append(wall_ms)
                     cpu.append(cpu_ms)
                     if rep.result is not None and rep.result.solved:
@@ -325,6 +332,8 @@ def run(args: argparse.Namespace) -> int:
         "idle_sleep_lateness_ms": _stats(idle),
         "latency_ms": _stats(np.array(latency)),
         "solve_ms": _stats(np.array(solve)),
+        "sensors": args.sensors,
+        "phases_ms": {k: _stats(np.array(v)) for k, v in phases.items()},
         "solver_failures": comp.counters.solver_failures,
         "targets": {"overruns": 0, "latency_p99_ms": 5.0},
     }
@@ -339,6 +348,16 @@ def run(args: argparse.Namespace) -> int:
                 "tick_cpu_ms", "latency_ms", "solve_ms"):
         s = result[key]
         print(f"  {key:18s} median {s['median']:8.3f}  p99 {s['p99']:8.3f}  max {s['max']:8.3f}")
+    ph = result["phases_ms"]
+    print("  the tick's split (ms; tick_ms is link + state + checks + controller + output, minus the "
+          "state's wrench input; tick_call_ms adds rerun and publish):")
+    for k in TICK_PHASES:
+        print(f"    {k:12s} median {ph[k]['median']:7.3f}  p99 {ph[k]['p99']:7.3f}")
+    others = [k for k in TICK_PHASES if k != "controller" and math.isfinite(ph[k]["median"])]
+    if others:
+        top = max(others, key=lambda k: ph[k]["median"])
+        result["largest_besides_controller"] = top
+        print(f"  the largest part besides the controller: {top}")
     ok = result["overruns"] == 0 and result["latency_ms"]["p99"] < 5.0
     print(f"  targets (0 overruns, p99 latency < 5 ms): {'met' if ok else 'NOT met'}")
     if page is not None:

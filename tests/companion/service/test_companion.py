@@ -389,3 +389,22 @@ def test_a_dvl_fix_held_past_fix_stale_after_releases_as_stale_telemetry():
         assert f.companion.supervisor.release_cause == "stale telemetry"
         assert 2.0 <= f.emu.time - t0 <= 2.3      # the last fix was at most one 0.2 s period old
         assert f.companion.session.gates.pos.held > 80
+
+
+@pytest.mark.integration
+def test_an_engaged_tick_reports_its_split_and_the_parts_add_up():
+    """rov-bench loop's split (issue 26, item 3) comes from the tick itself: every part is
+    there, none negative, the controller's is the solve's call, and the parts before the
+    tick's end add up to tick_ms (the state's wrench input comes after it)."""
+    from companion.service.flight import TICK_PHASES
+
+    with flight() as f:
+        engage(f)
+        for _ in range(10):
+            rep = f.step()
+            ph = rep.phases_ms
+            assert rep.mode is Mode.ACTIVE and set(ph) == set(TICK_PHASES)
+            assert all(v >= 0.0 for v in ph.values()), ph
+            assert ph["controller"] >= rep.result.solve_ms > 0.0
+            inside = ph["link"] + ph["checks"] + ph["controller"] + ph["output"]
+            assert inside <= rep.tick_ms + 1e-6 <= inside + ph["state"] + 2e-6

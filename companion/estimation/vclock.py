@@ -82,7 +82,10 @@ class VehicleClock:
         self._ts: float | None = None        # TIMESYNC offset
         self._ts_at = -math.inf
         self._now = -math.inf                # latest companion time seen
-        self._recent: deque[tuple[float, float]] = deque()   # (now, now - vehicle_s), last window
+        # (now, now - vehicle_s) of the last window, as a sliding minimum: each d is larger than
+        # the one before it (an entry with a later or equal smaller d can never be the minimum
+        # again), so the window's minimum is the first entry (observations come in time order)
+        self._recent: deque[tuple[float, float]] = deque()
 
     # -- inputs ----------------------------------------------------------------------------
     def observe(self, now: float, vehicle_s: float) -> None:
@@ -99,6 +102,8 @@ class VehicleClock:
             self._est = min(risen, d)
         self._est_at = max(self._est_at, float(now))
         self._now = max(self._now, float(now))
+        while self._recent and self._recent[-1][1] >= d:
+            self._recent.pop()
         self._recent.append((float(now), d))
         while self._recent and self._recent[0][0] < self._now - self.recent_window:
             self._recent.popleft()
@@ -138,7 +143,7 @@ class VehicleClock:
             assert self._ts is not None
             if not self._recent:
                 return self._ts if self._est is None else min(self._ts, self._est)
-            return min(self._ts, min(d for _, d in self._recent))
+            return min(self._ts, self._recent[0][1])
         return self._est
 
     def to_local(self, vehicle_s: float, now: float | None = None) -> float:

@@ -374,8 +374,8 @@ class Flight:
                 return self._fail(report, f"mission refused: {exc}")
         t = now - self._t0
         self._tell_progress(t, x, report)
-        report.x_ref = self.reference.state(t + self.lookahead)[0]
-        report.p_ref_now = self.reference.state(t)[0][:3] if self.lookahead else report.x_ref[:3]
+        refs = self.reference.state(np.array([t + self.lookahead, t]))[0]   # one call: both times
+        report.x_ref, report.p_ref_now = refs[0], refs[1][:3]
         report.lookahead_s = self.lookahead
         try:
             kalman = self.session.kalman

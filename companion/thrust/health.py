@@ -65,7 +65,7 @@ import numpy as np
 from companion.thrust.allocation import Allocator
 from companion.thrust.thrusters import ThrusterConfig
 
-__all__ = ["HealthConfig", "ThrusterFailure", "ThrusterHealth", "column_fit", "replan_allocator"]
+__all__ = ["HealthConfig", "ThrusterFailure", "ThrusterHealth", "column_fits", "replan_allocator"]
 
 log = logging.getLogger(__name__)
 
@@ -115,33 +115,34 @@ class ThrusterFailure:
                 f"{self.explained_n:.1f} N explained); re-planning on the others")
 
 
-def column_fit(y: np.ndarray, fj: np.ndarray, bj: np.ndarray, w: np.ndarray
-               ) -> tuple[float, float, float]:
-    """The fit (2) of the module doc for one column: ``(a, R2, E)``.
+def column_fits(y: np.ndarray, F: np.ndarray, B: np.ndarray, w: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fit (2) of the module doc for every column at once: ``(a, R2, E)``, each (m,).
 
-    ``y`` (n, 6) the deficits relative to the baseline, ``fj`` (n,) the commanded thrusts of
-    the column, ``bj`` (6,) the column, ``w`` (6,) the weights. ``R2`` is in [0, 1] (0 when
-    ``y`` or ``fj`` has no variation to explain); ``E`` in the units of ``y``.
+    ``y`` (n, 6) the deficits relative to the baseline, ``F`` (n, m) the commanded thrusts,
+    ``B`` (6, m) the columns, ``w`` (6,) the weights. ``R2`` is in [0, 1] (0 for a column when
+    ``y`` or its thrusts have no variation to explain); ``E`` in the units of ``y``.
     """
-    n = fj.size
-    bw = bj * w
-    bb = float(bj @ bw)
+    n, m = F.shape
+    zeros = np.zeros(m)
+    BW = B * w[:, None]                                   # (6, m)
+    bb = np.einsum("im,im->m", B, BW)
     total = float(np.einsum("ki,ki,i->", y, y, w))
-    if n < 3 or bb <= 0.0 or total <= 0.0:
-        return 0.0, 0.0, 0.0
-    z = (y @ bw) / bb
-    fm, zm = float(fj.mean()), float(z.mean())
-    fc = fj - fm
-    sff = float(fc @ fc)
-    if sff <= 1e-12 * max(1.0, fm * fm) * n:
-        return 0.0, 0.0, 0.0
-    a = -float(fc @ (z - zm)) / sff
-    fit = zm - a * fc                      # s - a f_j over the window, along b_j
-    explained = float(fit @ fit) * bb
+    if n < 3 or total <= 0.0:
+        return zeros, zeros.copy(), zeros.copy()
+    ok = bb > 0.0
+    Z = (y @ BW) / np.where(ok, bb, 1.0)                  # (n, m)
+    fm, zm = F.mean(axis=0), Z.mean(axis=0)
+    fc = F - fm
+    sff = np.einsum("km,km->m", fc, fc)
+    ok &= sff > 1e-12 * np.maximum(1.0, fm * fm) * n
+    a = np.where(ok, -np.einsum("km,km->m", fc, Z - zm) / np.where(ok, sff, 1.0), 0.0)
+    fit = zm - a * fc                                     # s - a f_j over the window, along b_j
+    explained = np.where(ok, np.einsum("km,km->m", fit, fit) * bb, 0.0)
     # ||y - b_j fit||^2 = ||y||^2 - 2 fit . (b_j^T W y) + fit^2 ||b_j||^2 = total - explained
     # (the line fit's normal equations make the cross term equal to the explained part)
-    r2 = min(max(explained / total, 0.0), 1.0)
-    return a, r2, math.sqrt(explained / n)
+    r2 = np.clip(explained / total, 0.0, 1.0)
+    return a, r2, np.sqrt(explained / n)
 
 
 class ThrusterHealth:
@@ -216,11 +217,9 @@ class ThrusterHealth:
         nb = self._nb
         y = d[nb:] - d[:nb].mean(axis=0)
         Fw = F[nb:]
-        fits = {}
-        for j in range(self.n):
-            if j + 1 in self.failed:
-                continue
-            fits[j + 1] = column_fit(y, Fw[:, j], self.B[:, j], self._w)
+        a_all, r2_all, e_all = column_fits(y, Fw, self.B, self._w)
+        fits = {j + 1: (float(a_all[j]), float(r2_all[j]), float(e_all[j]))
+                for j in range(self.n) if j + 1 not in self.failed}
         self.last = fits
         c = self.cfg
         best = max(fits, key=lambda m: fits[m][1], default=None)

@@ -140,3 +140,20 @@ def test_unwrap_us_follows_the_32_bit_microsecond_wrap():
     assert unwrap_us(5_000_000, 3 * wrap + 5.2) == pytest.approx(3 * wrap + 5.0)
     assert unwrap_us(2**32 + 7, 0.0) == pytest.approx(7e-6)                    # out of range: mod
     assert math.isnan(unwrap_us(1, math.nan))
+
+
+def test_the_recent_minimum_is_the_window_minimum_at_every_step():
+    """The sliding minimum (O(1) a call: offset() is asked ~11 times a tick, and the min over a
+    2 s window of 100 samples a second was 30 % of the tick's MAVLink-in time) gives what the
+    minimum over the window's samples gives, with TIMESYNC above every arrival."""
+    rng = np.random.default_rng(4)
+    c = VehicleClock()
+    seen = []
+    for k in range(2000):
+        now = 100.0 + 0.01 * k
+        vehicle_s = now - (5.0 + 0.02 * rng.random() + (0.05 if k % 97 == 0 else 0.0))
+        c.observe(now, vehicle_s)
+        assert c.on_timesync(now, now - 99.0, 0.0)     # a TIMESYNC offset (99 s) above every arrival
+        seen.append((now, now - vehicle_s))
+        window = [d for t, d in seen if t >= now - c.recent_window]
+        assert c.offset(now) == min(window)

@@ -19,7 +19,7 @@ from companion.mission.reference import load_trajectory
 from companion.service.companion import at_rate
 from companion.safety.supervisor import Mode
 from companion.thrust.health import (HealthConfig, ThrusterFailure, ThrusterHealth,
-                                       column_fit, replan_allocator)
+                                       column_fits, replan_allocator)
 from companion.thrust.thrusters import load_thrusters
 from sitl.emulator.cli import build_parser
 from sitl.world.closed_loop import simulate
@@ -34,20 +34,25 @@ B = Allocator(THR).B
 
 
 # -- the fit and the detector on synthetic data ------------------------------------------------
-def test_column_fit_finds_the_column_and_the_gain():
+def test_column_fits_find_the_column_and_the_gain():
     rng = np.random.default_rng(1)
     f = rng.uniform(-20, 20, (40, 8))
     w = np.array([1, 1, 1, 25, 25, 25.0])
     for j in range(8):
         y = -np.outer(f[:, j], B[:, j]) + 0.05 * rng.standard_normal((40, 6))
-        a, r2, e = column_fit(y, f[:, j], B[:, j], w)
-        assert a == pytest.approx(1.0, abs=0.02) and r2 > 0.99 and e > 5
-        others = [column_fit(y, f[:, k], B[:, k], w)[1] for k in range(8) if k != j]
+        a, r2, e = column_fits(y, f, B, w)
+        assert a[j] == pytest.approx(1.0, abs=0.02) and r2[j] > 0.99 and e[j] > 5
+        others = [r2[k] for k in range(8) if k != j]
         assert max(others) < 0.6, (j, others)   # the other columns explain much less
     # a deficit orthogonal to the column is not explained by it
-    a, r2, _ = column_fit(np.outer(f[:, 0], np.array([0, 0, 1, 0, 0, 0.])), f[:, 0], B[:, 0], w)
-    assert r2 < 1e-9
-    assert column_fit(np.zeros((40, 6)), f[:, 0], B[:, 0], w) == (0.0, 0.0, 0.0)
+    a, r2, _ = column_fits(np.outer(f[:, 0], np.array([0, 0, 1, 0, 0, 0.])), f, B, w)
+    assert r2[0] < 1e-9
+    assert all(np.array_equal(v, np.zeros(8)) for v in column_fits(np.zeros((40, 6)), f, B, w))
+    # a column whose thrusts never vary explains nothing (and is not divided by zero)
+    held = f.copy()
+    held[:, 3] = 7.0
+    a, r2, e = column_fits(-np.outer(f[:, 0], B[:, 0]), held, B, w)
+    assert (a[3], r2[3], e[3]) == (0.0, 0.0, 0.0) and r2[0] > 0.99
 
 
 def _synthetic(motor, mode, T, seconds=20.0, seed=0, declared=()):

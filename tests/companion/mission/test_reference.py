@@ -84,3 +84,12 @@ def test_waypoints_and_hold_after():
 
     with pytest.raises(ConfigError, match=r"m.yaml: mission.waypoints\[1\].speed"):
         parse_waypoints(bad)
+
+
+@pytest.mark.parametrize("name", ["sine", "helix", "hold"])
+def test_one_vector_call_gives_the_scalar_calls_states(name):
+    """The service asks for the reference at the look-ahead and now in one call (flight.step)."""
+    ref = load_trajectory(name).placed(np.array([1.0, -2.0, 12.0]), 0.7)
+    for t in (0.0, 3.3, 17.2, 99.0):
+        X = ref.state(np.array([t + 0.15, t]))[0]
+        assert np.allclose(X[0], ref.state(t + 0.15)[0]) and np.allclose(X[1], ref.state(t)[0])

@@ -435,11 +435,16 @@ class TelemetryGates:
         src.track = track
         src.chain.clear()
         src.chain_count = 0
+        self._fresh(src, now, boot_ms, item.t)
+        return True
+
+    def _fresh(self, src: _Source, now: float, boot_ms: int, t: float) -> None:
+        """An accepted sample stamped ``boot_ms`` (``t`` s) read at ``now``: the source's age
+        and the vehicle clock follow it (a new sample, or a held fix's repeat)."""
         src.last_time, src.last_boot_ms = now, boot_ms
         src.accepted += 1
         src.arrivals.append(now)
-        self.clock.observe(now, item.t)
-        return True
+        self.clock.observe(now, t)
 
     def on_attitude(self, now: float, boot_ms: int, roll: float, pitch: float, yaw: float,
                     p: float, q: float, r: float) -> bool:
@@ -486,14 +491,11 @@ class TelemetryGates:
         dt = max(boot_ms / 1000.0 - last.t, 0.0)
         if abs(z - last.q[2] - last.wq[2] * dt) > 0.5 * self.limits.max_accel * dt * dt + self.limits.position_floor:
             return self._reject(src, f"{src.name} jump")
-        src.last_time, src.last_boot_ms = now, boot_ms
-        src.accepted += 1
+        self._fresh(src, now, boot_ms, boot_ms / 1000.0)
         src.held += 1
         assert self.position is not None
         if float(np.linalg.norm(self.position[3:6])) < HELD_AT_REST_M_S:
             src.fix_boot_ms = boot_ms     # held at rest: nothing to dead-reckon, the fix stays good
-        src.arrivals.append(now)
-        self.clock.observe(now, boot_ms / 1000.0)
         self.position = self.position.copy()
         self.position[2] = z
         return True

@@ -22,6 +22,19 @@ vehicle with nothing to see in any one sample. Two cross-checks that such a drif
   vehicle held still (its position corrections), the size of the spoof the check is for. The
   EKF's outputs are not raw sensors; the check needs the DVL's own messages to be sound.
 
+**The depth the filter flies on** is the pressure sensor's once it is calibrated
+(:meth:`depth_for_fix`): each LOCAL_POSITION_NED fix's z is replaced by the latest pressure depth,
+carried to the fix's stamp by the fix's own vertical velocity, when that depth is at most
+``max_pressure_age`` s (vehicle time) from the fix, and when the sensor is quiet enough to fly
+on: the calibration samples' scatter against the EKF's z (their standard deviation) at most ``fuse_noise``
+(a Bar30 reads to a few mm; ArduSub 4.7 SITL's SCALED_PRESSURE2 at the surface scatters by
+about 0.1 m, and there the filter keeps the EKF's smoothed z). The EKF's z is only checked
+against it. Fused
+as it came, a z drifting 5 cm/s against a genuine vz made the filter explain the difference with
+a vertical force, and the controller pushed the true vehicle down at four times the drift: 1 m
+before the check's 7 s had passed. Without a fresh pressure sample (no sensor, a dropout, before
+calibration) the fix's own z is used.
+
 What no check here can catch: a spoofer that forges velocity and position consistently and
 leaves depth alone moves the vehicle horizontally unseen. Only signing (or a second, independent
 horizontal reference) closes that.
@@ -29,6 +42,7 @@ horizontal reference) closes that.
 
 from __future__ import annotations
 
+import logging
 import math
 import statistics
 from collections import deque
@@ -37,14 +51,17 @@ __all__ = ["PositionCrossCheck"]
 
 _G = 9.80665
 
+log = logging.getLogger(__name__)
+
 
 class PositionCrossCheck:
     """Depth against the pressure sensor and displacement against velocity (module docstring)."""
 
     def __init__(self, *, density: float = 1000.0, depth_tol: float = 0.3, depth_for: float = 1.0,
-                 calibration_samples: int = 10, drift_window: float = 20.0, drift_tol: float = 0.3,
+                 calibration_samples: int = 20, drift_window: float = 20.0, drift_tol: float = 0.3,
                  max_gap: float = 1.0, hold: float = 5.0, velocity_check: bool = True,
-                 min_span: float = 2.0) -> None:
+                 min_span: float = 2.0, max_pressure_age: float = 0.25,
+                 fuse_noise: float = 0.03) -> None:
         self.density = density
         self.depth_tol = depth_tol
         self.depth_for = depth_for
@@ -55,6 +72,8 @@ class PositionCrossCheck:
         self.max_gap = max_gap
         self.hold = hold
         self.velocity_check = velocity_check
+        self.max_pressure_age = max_pressure_age
+        self.fuse_noise = fuse_noise
         self._now = 0.0
         self._found_at = -math.inf
         self.finding = ""
@@ -72,13 +91,17 @@ class PositionCrossCheck:
         self._last_xy: tuple[float, float] | None = None
         self.finding = ""
         self.pressure_depth: float | None = None
+        self._pressure_t: float | None = None   # vehicle stamp of pressure_depth, s
+        self.pressure_noise: float | None = None   # m: the calibration's scatter (module doc)
 
     @property
     def calibrated(self) -> bool:
         return self._p0 is not None
 
     # -- depth ---------------------------------------------------------------------------------
-    def on_pressure(self, now: float, press_abs_hpa: float) -> None:
+    def on_pressure(self, now: float, press_abs_hpa: float, t_vehicle: float | None = None) -> None:
+        """A SCALED_PRESSURE(2) sample, ``t_vehicle`` its vehicle stamp in s (None: not usable
+        for :meth:`depth_for_fix`, only checked)."""
         self._now = now
         p = float(press_abs_hpa) * 100.0
         if not math.isfinite(p) or self._z is None:
@@ -88,8 +111,13 @@ class PositionCrossCheck:
             self._calib.append(p - rho_g * self._z)
             if len(self._calib) >= self.calibration_samples:
                 self._p0 = statistics.median(self._calib)
+                self.pressure_noise = statistics.pstdev(self._calib) / rho_g
+                log.info("depth: the pressure sensor scatters %.3f m against the EKF's z: %s",
+                         self.pressure_noise, "the filter flies on it" if self.flies_on_pressure
+                         else f"above {self.fuse_noise:g} m, the filter flies on the EKF's z (checked only)")
             return
         self.pressure_depth = (p - self._p0) / rho_g
+        self._pressure_t = None if t_vehicle is None else float(t_vehicle)
         err = self._z - self.pressure_depth
         if abs(err) <= self.depth_tol:
             self._depth_bad_since = None
@@ -99,6 +127,22 @@ class PositionCrossCheck:
         if now - self._depth_bad_since >= self.depth_for:
             self._find(f"depth {self._z:.2f} m, but the pressure sensor says {self.pressure_depth:.2f} m "
                        f"(more than {self.depth_tol:g} m apart for {now - self._depth_bad_since:.1f} s)")
+
+    @property
+    def flies_on_pressure(self) -> bool:
+        """Calibrated, and quiet enough for the filter to fly on (module doc)."""
+        return self.pressure_noise is not None and self.pressure_noise <= self.fuse_noise
+
+    def depth_for_fix(self, t_vehicle: float, z: float, vz: float) -> float:
+        """The depth to fuse for a fix stamped ``t_vehicle`` (s) reporting ``z`` and ``vz``: the
+        pressure depth carried to ``t_vehicle`` at ``vz`` when one is at most
+        ``max_pressure_age`` s away, else ``z`` (module doc)."""
+        tp, d = self._pressure_t, self.pressure_depth
+        if tp is None or d is None or not self.flies_on_pressure \
+                or not (math.isfinite(vz) and math.isfinite(t_vehicle)) \
+                or abs(t_vehicle - tp) > self.max_pressure_age:
+            return float(z)
+        return d + float(vz) * (float(t_vehicle) - tp)
 
     # -- horizontal ----------------------------------------------------------------------------
     def on_position(self, now: float, t_vehicle: float, x: float, y: float, z: float,

@@ -275,12 +275,15 @@ class VehicleSession:
         elif t == "LOCAL_POSITION_NED":
             vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
             if self.gates.on_position(now, int(msg.time_boot_ms), *vals):
-                self.crosscheck.on_position(now, msg.time_boot_ms / 1e3, msg.x, msg.y, msg.z, msg.vx, msg.vy)
-                if self.kalman is not None:
-                    self.kalman_batch.position(self.gates.clock.to_local(msg.time_boot_ms / 1e3), vals)
+                t_fix = msg.time_boot_ms / 1e3
+                self.crosscheck.on_position(now, t_fix, msg.x, msg.y, msg.z, msg.vx, msg.vy)
+                if self.kalman is not None:     # its depth from the pressure sensor (crosscheck doc)
+                    vals = (msg.x, msg.y, self.crosscheck.depth_for_fix(t_fix, msg.z, msg.vz),
+                            msg.vx, msg.vy, msg.vz)
+                    self.kalman_batch.position(self.gates.clock.to_local(t_fix), vals)
         elif t == "SCALED_PRESSURE2" or (t == "SCALED_PRESSURE" and not self._pressure2_seen):
             self._pressure2_seen = self._pressure2_seen or t == "SCALED_PRESSURE2"
-            self.crosscheck.on_pressure(now, msg.press_abs)
+            self.crosscheck.on_pressure(now, msg.press_abs, msg.time_boot_ms / 1e3)
         elif t == "SERVO_OUTPUT_RAW":
             at = self._report_time(unwrap_us(int(msg.time_usec), self.gates.att.last_boot_ms / 1e3))
             self.takeover.on_servo_output(now, [int(getattr(msg, f"servo{i}_raw", 0) or 0)

@@ -127,3 +127,36 @@ def test_the_velocity_check_can_be_off_and_the_depth_check_stays_on():
     assert c.findings == 0
     _fly(c, 5.0, t0=t + 0.2, depth_spoof=lambda s: 1.0)
     assert c.doubtful(t + 5.2) and "pressure sensor says" in c.finding
+
+
+def test_the_depth_to_fuse_is_the_pressure_sensors_carried_to_the_fix_by_its_vertical_speed():
+    """The filter flies on the pressure depth once calibrated: the latest one, moved to the fix's
+    stamp at the fix's vz; a fix's own z before calibration, without a stamp, or when the pressure
+    sample is more than max_pressure_age from the fix (a dropout of the sensor's stream)."""
+    c = PositionCrossCheck(max_pressure_age=0.25)
+    assert c.depth_for_fix(0.0, 5.0, 0.0) == 5.0                     # nothing calibrated yet
+    for k in range(22):
+        c.on_position(0.1 * k, 0.1 * k, 0.0, 0.0, 5.0, 0.0, 0.0)
+        c.on_pressure(0.1 * k, _hpa(5.0), 0.1 * k)
+    assert c.calibrated
+    c.on_pressure(2.5, _hpa(5.2), 2.5)
+    assert c.depth_for_fix(2.6, 4.0, 0.5) == pytest.approx(5.25, abs=1e-6)   # 5.2 + 0.5 m/s * 0.1 s
+    assert c.depth_for_fix(2.4, 4.0, 0.5) == pytest.approx(5.15, abs=1e-6)
+    assert c.depth_for_fix(2.8, 4.0, 0.5) == 4.0                     # 0.3 s away: the fix's own
+    assert c.depth_for_fix(2.6, 4.0, float("nan")) == 4.0
+    c.on_pressure(2.7, _hpa(5.2))                                    # no stamp: checked, not fused
+    assert c.depth_for_fix(2.7, 4.0, 0.0) == 4.0
+
+
+def test_a_pressure_sensor_that_scatters_more_than_fuse_noise_is_checked_but_not_flown_on():
+    """ArduSub 4.7 SITL's SCALED_PRESSURE2 at the surface scatters ~0.1 m against the EKF's z:
+    fused as the filter's depth, its innovations were refused and the position went stale at
+    engage. Such a sensor only checks the depth."""
+    rng = np.random.default_rng(1)
+    c = PositionCrossCheck(fuse_noise=0.03)
+    for k in range(22):
+        c.on_position(0.1 * k, 0.1 * k, 0.0, 0.0, 5.0, 0.0, 0.0)
+        c.on_pressure(0.1 * k, _hpa(5.0 + rng.normal(0.0, 0.1)), 0.1 * k)
+    assert c.calibrated and c.pressure_noise > 0.05 and not c.flies_on_pressure
+    c.on_pressure(2.3, _hpa(5.1), 2.3)
+    assert c.depth_for_fix(2.3, 5.0, 0.0) == 5.0

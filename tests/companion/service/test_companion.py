@@ -392,6 +392,37 @@ def test_a_dvl_fix_held_past_fix_stale_after_releases_as_stale_telemetry():
 
 
 @pytest.mark.integration
+def test_a_depth_spoofed_slowly_is_released_with_the_true_vehicle_held_at_its_depth():
+    """Issue 23.5: LOCAL_POSITION_NED z drifting 5 cm/s shallower, the pressure sensor genuine.
+    The filter flies on the pressure sensor's depth, so the true vehicle stays where it was
+    while the check waits for the drift to pass its tolerance; then a release for 'position
+    disagrees with independent sensors'. Before, the filter fused the drifting z against a
+    genuine vz and the true vehicle went 1 m deeper before the release (at 4x the drift)."""
+    from companion.safety.causes import Cause
+
+    with flight(trajectory="hold") as f:
+        engage(f)
+        f.step(40)
+        assert f.companion.supervisor.mode is Mode.ACTIVE
+        session = f.companion.session
+        assert session.crosscheck.calibrated
+        t0, z0 = f.emu.time, float(f.emu.plant.x[2])
+        genuine = session.handle
+
+        def spoofed(msg, now):
+            if msg.get_type() == "LOCAL_POSITION_NED":
+                msg.z -= 0.05 * (f.emu.time - t0)
+            genuine(msg, now)
+        session.handle = spoofed
+        moved = []
+        f.run_until(lambda r: moved.append(abs(float(f.emu.plant.x[2]) - z0)) or r.mode is not Mode.ACTIVE,
+                    12.0)
+        assert f.companion.supervisor.release_cause == Cause.POSITION_DISAGREES.value
+        assert 6.0 <= f.emu.time - t0 <= 9.0          # 0.3 m of drift, then 1 s of it
+        assert max(moved) < 0.1, max(moved)
+
+
+@pytest.mark.integration
 def test_an_engaged_tick_reports_its_split_and_the_parts_add_up():
     """rov-bench loop's split (issue 26, item 3) comes from the tick itself: every part is
     there, none negative, the controller's is the solve's call, and the parts before the

@@ -36,7 +36,7 @@ from companion.safety.supervisor import Mode
 from companion.service.session import VehicleSession
 from companion.service.settings import CompanionConfig
 from companion.thrust.allocation import Allocator, thrusts_to_pwm
-from companion.thrust.health import ThrusterHealth, replan_allocator
+from companion.thrust.health import FILTER_RESPONSE_S, ThrusterHealth, replan_allocator
 from companion.thrust.thrusters import ThrusterConfig
 from companion.vehicle.ardusub import (MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING, PWM_MAX, PWM_MIN,
                                        passthrough_function)
@@ -290,14 +290,14 @@ class Flight:
         then on the allocation (and a thrust-level NMPC) plans on the others. The evidence is
         the L1's ``sigma_hat``; with NMPC alone (no L1) the filter's ``disturbance`` estimate,
         which the L1 would adopt (a dead thruster is a safety matter, not an L1 feature)."""
-        sigma = result.sigma_hat
+        sigma, response = result.sigma_hat, 0.0
         if disturbance is not None and not getattr(self.controller, "use_l1", True):
-            sigma = disturbance
+            sigma, response = disturbance, FILTER_RESPONSE_S
         if self.health is None or self.allocator is None or sigma is None \
                 or isinstance(self.output, MixerOutput):
             return
         f_cmd = result.f if result.f is not None else self.allocator.thrusts(result.tau)
-        motor = self.health.update(t, sigma, f_cmd, result.tau)
+        motor = self.health.update(t, sigma, f_cmd, result.tau, response_s=response)
         if motor is None:
             return
         failure = self.health.failures[-1]

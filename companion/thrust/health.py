@@ -17,6 +17,15 @@ normal just before. Under hypothesis ``H_j`` (thruster j failed), ``y`` lies alo
 
     y(k) = b_j (s - a f_j(k-1)) + e(k),      a ~ 1 (the whole thrust lost), s = a g_j      (2)
 
+That is the L1's ``sigma_hat``, which follows a change of thrust within a tick. The filter's
+disturbance estimate (the evidence with NMPC alone, :mod:`companion.estimation.kalman`) is a
+random walk fused against the measurements, and follows a step of force as a first-order lag:
+fitted on twelve campaign runs with motor 5 dead, 0.1-1 s. Given such an evidence, the
+commanded thrusts go through the same lag (``response_s``, :data:`FILTER_RESPONSE_S`) before
+the fit: ``f_j`` below is then the lagged thrust. Without it, the filter's disturbance did not
+follow ``f_j`` closely enough for ``R2`` and the watch named a motor dead from the start in 9 of
+36 campaign runs with motor 5 dead (28 of 36 with the lag of 1 s; 0.25 s: 18; 0.5 s: 26).
+
 Both ``a`` and ``s`` act along ``b_j``: with the weighted inner product ``<u, v> = u^T W v``
 (``W = diag(1, 1, 1, 1/l^2, 1/l^2, 1/l^2)``, ``l = torque_scale_m``, torques as forces at
 ``l``), the least-squares fit of (2) over the window is the projection ``z(k) = <b_j, y(k)> /
@@ -65,9 +74,13 @@ import numpy as np
 from companion.thrust.allocation import Allocator
 from companion.thrust.thrusters import ThrusterConfig
 
-__all__ = ["HealthConfig", "ThrusterFailure", "ThrusterHealth", "column_fits", "replan_allocator"]
+__all__ = ["FILTER_RESPONSE_S", "HealthConfig", "ThrusterFailure", "ThrusterHealth", "column_fits", "replan_allocator"]
 
 log = logging.getLogger(__name__)
+
+#: s: the response time of the filter's disturbance estimate to a step of force, as the watch
+#: models it (module doc: measured 0.1-1 s; 1 s named the most dead motors in the campaign)
+FILTER_RESPONSE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -181,12 +194,17 @@ class ThrusterHealth:
         self._f: deque[np.ndarray] = deque(maxlen=self._nw + self._nb)   # thrusts paired with them
         self._candidate: int | None = None
         self._count = 0
+        self._lagged: np.ndarray | None = None    # the thrusts through the evidence's lag
+        self._response = 0.0
         self.last: dict[int, tuple[float, float, float]] = {}   #: motor -> (a, R2, E), last tick
 
-    def update(self, t: float, sigma_hat: Any, f_cmd: Any, tau_cmd: Any = None) -> int | None:
+    def update(self, t: float, sigma_hat: Any, f_cmd: Any, tau_cmd: Any = None, *,
+               response_s: float = 0.0) -> int | None:
         """One tick: ``sigma_hat`` (6,) of this tick's L1 update, ``f_cmd`` (n,) the thrusts this
         tick commands, ``tau_cmd`` (6,) the wrench they were allocated for (None: ``B f_cmd``,
-        no saturation deficit). Returns the motor number (1..n) named failed at this tick, else
+        no saturation deficit); ``response_s`` the evidence's first-order lag (0: the L1's,
+        within ``lag_ticks``; :data:`FILTER_RESPONSE_S` for the filter's disturbance; a change
+        restarts the history). Returns the motor number (1..n) named failed at this tick, else
         None; each motor is named once (then in :attr:`failed` and :attr:`failures`).
         Non-finite input is skipped (the history restarts: no evidence from it).
         """
@@ -200,6 +218,13 @@ class ThrusterHealth:
             self.reset()
             return None
         deficit = np.zeros(6) if tau is None else self.B @ f - tau
+        if response_s != self._response:
+            self.reset()
+            self._response = float(response_s)
+        if self._response > 0.0:
+            k = -math.expm1(-self.period / self._response)
+            self._lagged = f.copy() if self._lagged is None else self._lagged + k * (f - self._lagged)
+            f = self._lagged.copy()
         # sigma_hat now is about the thrusts of lag_ticks ago: pair them
         self._pending.append((f, deficit))
         if len(self._pending) <= self.cfg.lag_ticks:

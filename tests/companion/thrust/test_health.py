@@ -55,9 +55,12 @@ def test_column_fits_find_the_column_and_the_gain():
     assert (a[3], r2[3], e[3]) == (0.0, 0.0, 0.0) and r2[0] > 0.99
 
 
-def _synthetic(motor, mode, T, seconds=20.0, seed=0, declared=()):
-    """sigma_hat as (1) of the module doc: a constant current, noise, and the failure."""
+def _synthetic(motor, mode, T, seconds=20.0, seed=0, declared=(), lag_s=0.0, response_s=0.0):
+    """sigma_hat as (1) of the module doc: a constant current, noise, and the failure; with
+    ``lag_s`` the failure's deficit reaches the evidence through a first-order lag (the filter's
+    disturbance estimate), and ``response_s`` is what the detector is told of it."""
     rng = np.random.default_rng(seed)
+    seen = np.zeros(6)
     det = ThrusterHealth(B, PERIOD, declared=declared)
     alloc = Allocator(THR)
     d = np.array([8.0, 3.0, 2.0, 0.2, 0.4, 0.1])
@@ -70,8 +73,10 @@ def _synthetic(motor, mode, T, seconds=20.0, seed=0, declared=()):
         sigma = d + rng.normal(0, 1, 6) * [0.3, 0.3, 0.3, 0.05, 0.05, 0.05]
         if prev is not None and motor and t - PERIOD >= T:
             stuck = prev[motor - 1] if stuck is None else stuck
-            sigma = sigma - B[:, motor - 1] * (prev[motor - 1] - (stuck if mode == "stuck" else 0.0))
-        m = det.update(t, sigma, f, tau)
+            lost = B[:, motor - 1] * (prev[motor - 1] - (stuck if mode == "stuck" else 0.0))
+            seen = lost if lag_s <= 0 else seen - np.expm1(-PERIOD / lag_s) * (lost - seen)
+            sigma = sigma - seen
+        m = det.update(t, sigma, f, tau, response_s=response_s)
         if m is not None:
             named.append((m, t))
         prev = f
@@ -86,6 +91,22 @@ def test_detector_names_each_motor_within_2_s(motor, mode):
     assert 0.0 < named[0][1] - 8.0 <= 2.0, named
     assert det.failed == {motor} and isinstance(det.failures[0], ThrusterFailure)
     assert f"thruster {motor} failed" in det.failures[0].message()
+
+
+def test_evidence_that_lags_like_the_filters_disturbance_is_named_sooner_once_the_lag_is_known():
+    """NMPC alone gives the watch the filter's disturbance, which follows a lost thrust as a
+    first-order lag (~1 s). Fitted against the thrusts as commanded, a dead motor was named
+    0.7-6.3 s after it died (3 s in the mean over the eight); against the thrusts through the same
+    lag, each within 1 s."""
+    from companion.thrust.health import FILTER_RESPONSE_S
+    late, known = [], []
+    for motor in range(1, 9):
+        for out, response in ((late, 0.0), (known, FILTER_RESPONSE_S)):
+            named = _synthetic(motor, "zero", T=8.0, lag_s=FILTER_RESPONSE_S, response_s=response)[1]
+            assert [m for m, _ in named] == [motor], (motor, response, named)
+            out.append(named[0][1] - 8.0)
+    assert max(known) <= 1.0 < max(late), (known, late)
+    assert sum(late) > 2.5 * sum(known), (known, late)
 
 
 @pytest.mark.integration

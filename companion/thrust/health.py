@@ -1,6 +1,8 @@
-"""A dead or stuck thruster, named from what the controller already sees: the L1 estimate.
+"""A dead or stuck thruster, named from an estimate of the wrench the vehicle did not get.
 
-The L1 (:mod:`companion.control.l1`) estimates ``sigma``, the wrench the vehicle receives on top of the
+The evidence is the L1's estimate, or with NMPC alone the Kalman filter's disturbance estimate
+(:meth:`companion.service.flight.Flight._watch_thrusters`). The L1 (:mod:`companion.control.l1`)
+estimates ``sigma``, the wrench the vehicle receives on top of the
 one the controller believes it applied (``tau``). The allocation turns ``tau`` into thrusts
 ``f`` (``tau ~ B f``, :mod:`companion.thrust.allocation`). If thruster ``j`` delivers ``g_j`` instead
 of its commanded ``f_j`` (``g_j = 0``: dead; ``g_j = f_j(T)``: stuck at the failure time ``T``),
@@ -18,13 +20,16 @@ normal just before. Under hypothesis ``H_j`` (thruster j failed), ``y`` lies alo
     y(k) = b_j (s - a f_j(k-1)) + e(k),      a ~ 1 (the whole thrust lost), s = a g_j      (2)
 
 That is the L1's ``sigma_hat``, which follows a change of thrust within a tick. The filter's
-disturbance estimate (the evidence with NMPC alone, :mod:`companion.estimation.kalman`) is a
+disturbance estimate (:mod:`companion.estimation.kalman`) is a
 random walk fused against the measurements, and follows a step of force as a first-order lag:
 fitted on twelve campaign runs with motor 5 dead, 0.1-1 s. Given such an evidence, the
 commanded thrusts go through the same lag (``response_s``, :data:`FILTER_RESPONSE_S`) before
 the fit: ``f_j`` below is then the lagged thrust. Without it, the filter's disturbance did not
 follow ``f_j`` closely enough for ``R2`` and the watch named a motor dead from the start in 9 of
-36 campaign runs with motor 5 dead (28 of 36 with the lag of 1 s; 0.25 s: 18; 0.5 s: 26).
+36 campaign runs with motor 5 dead flown by NMPC alone (28 of 36 with the lag of 1 s; 0.25 s:
+18; 0.5 s: 26). With the L1 on, the same evidence named a dead motor more often than the L1's
+own ``sigma_hat`` (full campaign: 255 against 151 of 336 runs) but the L1 + NMPC runs failed a
+little more often (30 against 27 of 404 feasible runs), so the L1 keeps its own.
 
 Both ``a`` and ``s`` act along ``b_j``: with the weighted inner product ``<u, v> = u^T W v``
 (``W = diag(1, 1, 1, 1/l^2, 1/l^2, 1/l^2)``, ``l = torque_scale_m``, torques as forces at
@@ -74,7 +79,8 @@ import numpy as np
 from companion.thrust.allocation import Allocator
 from companion.thrust.thrusters import ThrusterConfig
 
-__all__ = ["FILTER_RESPONSE_S", "HealthConfig", "ThrusterFailure", "ThrusterHealth", "column_fits", "replan_allocator"]
+__all__ = ["FILTER_RESPONSE_S", "HealthConfig", "ThrusterFailure", "ThrusterHealth", "column_fits",
+           "replan_allocator"]
 
 log = logging.getLogger(__name__)
 
@@ -123,8 +129,8 @@ class ThrusterFailure:
 
     def message(self) -> str:
         """One line for the log and the Rerun event."""
-        return (f"thruster {self.motor} failed (dead or stuck): sigma_hat follows its column "
-                f"(R2 {self.confidence:.2f}, loss gain {self.loss:.2f}, 1 = all of its thrust; "
+        return (f"thruster {self.motor} failed (dead or stuck): the disturbance estimate follows "
+                f"its column (R2 {self.confidence:.2f}, loss gain {self.loss:.2f}, 1 = all of its thrust; "
                 f"{self.explained_n:.1f} N explained); re-planning on the others")
 
 
@@ -159,7 +165,8 @@ def column_fits(y: np.ndarray, F: np.ndarray, B: np.ndarray, w: np.ndarray
 
 
 class ThrusterHealth:
-    """Names a failed thruster from the L1 estimate and the commanded thrusts (module doc).
+    """Names a failed thruster from a disturbance estimate (the filter's or the L1's) and the
+    commanded thrusts (module doc).
 
     ``B`` (6 x n) is the allocation matrix (:attr:`Allocator.B`), ``period`` the tick (s);
     ``declared`` are motors already known failed (not tested). Feed :meth:`update` every tick.

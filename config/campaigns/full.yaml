@@ -6,9 +6,9 @@
 # Flown through the companion's allocation at the vehicle file's 16 V (battery_v), the thruster
 # watch re-planning, the service's round trip; each row says whether the run was feasible (the
 # truth vehicle's wrench within its working thrusters' T200 bounds).
-# Measured (issue 22, 2 workers, 758 s): 390/1008 failed (NMPC 40 %, L1 + NMPC 37 %), 242/808 of
-# the feasible ones (32 % / 28 %); all eight thrusters 7-8 % of the feasible runs, motor 1 dead
-# 21-23 %, motor 5 dead 74-87 %. Before (the +-50 box, B diag(alive) B+ tau, the one-sample L1 on
+# Measured (issue 22, 2 workers, 561 s): 154/1008 failed (NMPC 16 %, L1 + NMPC 15 %), 60/808 of
+# the feasible ones (8.2 % / 6.7 %); all eight thrusters 1-2 % of the feasible runs, motor 1 dead
+# 9-11 %, motor 5 dead 19 / 7 %. Before (the +-50 box, B diag(alive) B+ tau, the one-sample L1 on
 # the look-ahead state, the tight filter tuning): 690/1008 (64 % / 73 %).
 name: full
 master_seed: 16

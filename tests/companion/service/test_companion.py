@@ -384,11 +384,15 @@ def test_a_dvl_fix_held_past_fix_stale_after_releases_as_stale_telemetry():
         def lose_lock(e):
             e._fixes._dropout_end = e._fixes._next_dropout = math.inf
         f.emu.call(lose_lock)
-        t0 = f.emu.time
+        t0, start = f.emu.time, len(f.thruster_pwm)
         f.run_until(lambda r: r.mode is not Mode.ACTIVE, 6.0)
         assert f.companion.supervisor.release_cause == "stale telemetry"
         assert 2.0 <= f.emu.time - t0 <= 2.3      # the last fix was at most one 0.2 s period old
         assert f.companion.session.gates.pos.held > 80
+        # judged at the vehicle: its thrusters at 1500 from the release on, its motors given back
+        f.run_until(lambda r: r.mode in (Mode.STANDBY, Mode.FAILSAFE), 3.0)
+        assert time_to_neutral(f, start) <= 2.3 + 0.05 + 1e-9
+        assert f.servo_functions() == MOTORS
 
 
 @pytest.mark.integration
@@ -420,6 +424,10 @@ def test_a_depth_spoofed_slowly_is_released_with_the_true_vehicle_held_at_its_de
         assert f.companion.supervisor.release_cause == Cause.POSITION_DISAGREES.value
         assert 6.0 <= f.emu.time - t0 <= 9.0          # 0.3 m of drift, then 1 s of it
         assert max(moved) < 0.1, max(moved)
+        start = len(f.thruster_pwm) - 1               # the release's tick
+        f.run_until(lambda r: r.mode in (Mode.STANDBY, Mode.FAILSAFE), 3.0)
+        assert time_to_neutral(f, start) <= 0.05 + 1e-9
+        assert f.servo_functions() == MOTORS
 
 
 @pytest.mark.integration

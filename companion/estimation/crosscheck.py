@@ -23,17 +23,16 @@ vehicle with nothing to see in any one sample. Two cross-checks that such a drif
   EKF's outputs are not raw sensors; the check needs the DVL's own messages to be sound.
 
 **The depth the filter flies on** is the pressure sensor's once it is calibrated
-(:meth:`depth_for_fix`): each LOCAL_POSITION_NED fix's z is replaced by the latest pressure depth,
-carried to the fix's stamp by the fix's own vertical velocity, when that depth is at most
+(:meth:`depth_for_fix`): each LOCAL_POSITION_NED fix's z is replaced by the latest pressure
+depth, carried to the fix's stamp by the fix's own vertical velocity, when that depth is at most
 ``max_pressure_age`` s (vehicle time) from the fix, and when the sensor is quiet enough to fly
-on: the calibration samples' scatter against the EKF's z (their standard deviation) at most ``fuse_noise``
-(a Bar30 reads to a few mm; ArduSub 4.7 SITL's SCALED_PRESSURE2 at the surface scatters by
-about 0.1 m, and there the filter keeps the EKF's smoothed z). The EKF's z is only checked
-against it. Fused
-as it came, a z drifting 5 cm/s against a genuine vz made the filter explain the difference with
-a vertical force, and the controller pushed the true vehicle down at four times the drift: 1 m
-before the check's 7 s had passed. Without a fresh pressure sample (no sensor, a dropout, before
-calibration) the fix's own z is used.
+on: the calibration samples' scatter against the EKF's z (their standard deviation) at most
+``fuse_noise``. A Bar30 reads to a few mm; ArduSub 4.7 SITL's SCALED_PRESSURE2 at the surface
+scatters by about 0.1 m, and there the filter keeps the EKF's smoothed z. The EKF's z is only
+checked against it. Fused as it came, a z drifting 5 cm/s against a genuine vz made the filter
+explain the difference with a vertical force, and the controller pushed the true vehicle down at
+four times the drift: 1 m before the check's 7 s had passed. Without a fresh pressure sample (no
+sensor, a dropout, before calibration) the fix's own z is used.
 
 What no check here can catch: a spoofer that forges velocity and position consistently and
 leaves depth alone moves the vehicle horizontally unseen. Only signing (or a second, independent

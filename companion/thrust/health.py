@@ -192,6 +192,7 @@ class ThrusterHealth:
         if bad:
             raise ValueError(f"declared failed motors {bad} do not exist (1..{self.n})")
         self.failures: list[ThrusterFailure] = []
+        self._response = 0.0                      # s: the evidence's lag the history was built on
         self.reset()
 
     def reset(self) -> None:
@@ -202,7 +203,6 @@ class ThrusterHealth:
         self._candidate: int | None = None
         self._count = 0
         self._lagged: np.ndarray | None = None    # the thrusts through the evidence's lag
-        self._response = 0.0
         self.last: dict[int, tuple[float, float, float]] = {}   #: motor -> (a, R2, E), last tick
 
     def update(self, t: float, sigma_hat: Any, f_cmd: Any, tau_cmd: Any = None, *,
@@ -230,8 +230,7 @@ class ThrusterHealth:
             self._response = float(response_s)
         if self._response > 0.0:
             k = -math.expm1(-self.period / self._response)
-            self._lagged = f.copy() if self._lagged is None else self._lagged + k * (f - self._lagged)
-            f = self._lagged.copy()
+            f = self._lagged = f if self._lagged is None else self._lagged + k * (f - self._lagged)
         # sigma_hat now is about the thrusts of lag_ticks ago: pair them
         self._pending.append((f, deficit))
         if len(self._pending) <= self.cfg.lag_ticks:

@@ -11,7 +11,7 @@ accepted sample's stamp, so a backlog read late is old however recently it was r
 Every sample is checked, in this order, and a failing one is rejected and counted by reason:
 
 1. finite and within physical range (angles, rates <= ``max_rate``, speed <= ``max_speed``);
-2. ``time_boot_ms`` not going backwards (a reboot is believed after :data:`REBOOT_CONFIRM`
+2. ``time_boot_ms`` not going backwards (a reboot, :data:`REBOOT_STEP_MS`, is believed after :data:`REBOOT_CONFIRM`
    consecutive samples on a new timeline);
 3. the stamp is plausible: the vehicle-time step since the last accepted sample of the source
    (if within ``max_gap``) may exceed the arrival-time step by at most ``step_tolerance``, and
@@ -74,6 +74,12 @@ SCENARIO_MAX_CURRENT = math.sqrt(0.1 ** 2 + 0.3 ** 2 + 0.4 ** 2)
 
 #: consecutive samples on a new, restarted time_boot_ms timeline before it is believed a reboot
 REBOOT_CONFIRM = 5
+#: a step back of time_boot_ms is a reboot's candidate when it is this large (ms), or when the new
+#: timeline began after the old one's last sample arrived (its time_boot_ms at most the silence
+#: since, plus this slack in s for that sample's latency): an autopilot that reboots within
+#: seconds of its boot
+REBOOT_STEP_MS = 10_000
+REBOOT_SLACK_S = 1.0
 #: consecutive, mutually consistent rejected samples (and their vehicle-time span, s) that
 #: re-seed a source outside ACTIVE; the same count re-bases a vehicle clock contradicted by
 #: consecutive samples
@@ -283,12 +289,14 @@ class TelemetryGates:
             log.warning("telemetry rejected (%s), %d so far", why, src.rejected)
         return False
 
-    def _time_ok(self, src: _Source, boot_ms: int, name: str) -> bool:
+    def _time_ok(self, src: _Source, now: float, boot_ms: int, name: str) -> bool:
         if src.last_boot_ms >= 0 and boot_ms < src.last_boot_ms:
-            # A large step back may be a reboot of the autopilot. One forged or stray frame must
-            # not reset the checks: believe it only after REBOOT_CONFIRM consecutive samples that
-            # move forward on the new timeline.
-            if src.last_boot_ms - boot_ms > 10_000:
+            # A large step back, or a clock that started during the silence since the last
+            # sample, may be a reboot of the autopilot. One forged or stray frame must not reset
+            # the checks: believe it only after REBOOT_CONFIRM consecutive samples that move
+            # forward on the new timeline.
+            if src.last_boot_ms - boot_ms > REBOOT_STEP_MS \
+                    or boot_ms / 1000.0 <= now - src.last_time + REBOOT_SLACK_S:
                 if src.reboot_last >= 0 and 0 < boot_ms - src.reboot_last < 2000:
                     src.reboot_seen += 1
                 else:
@@ -381,7 +389,7 @@ class TelemetryGates:
     def _feed(self, src: _Source, now: float, boot_ms: int, q: np.ndarray, wq: np.ndarray,
               w: np.ndarray) -> bool:
         """Steps 2-4 of the module docstring and the re-seed rule; True if accepted."""
-        if not self._time_ok(src, boot_ms, src.name):
+        if not self._time_ok(src, now, boot_ms, src.name):
             return False
         t = boot_ms / 1000.0
         if not self._stamp_ok(src, now, t):
@@ -485,7 +493,7 @@ class TelemetryGates:
         not join the track: the next fix is judged against the last one over the time between
         them (a dropout's dead-reckoned distance is motion, not a jump). The fix itself ages
         (:meth:`fix_age`)."""
-        if not self._time_ok(src, boot_ms, src.name) or not self._stamp_ok(src, now, boot_ms / 1000.0):
+        if not self._time_ok(src, now, boot_ms, src.name) or not self._stamp_ok(src, now, boot_ms / 1000.0):
             return False
         last = src.track.last
         dt = max(boot_ms / 1000.0 - last.t, 0.0)

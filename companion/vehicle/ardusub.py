@@ -11,7 +11,7 @@ from pymavlink.dialects.v20 import ardupilotmega as _mav
 
 __all__ = ["MODES", "MODE_NAMES", "mode_name", "MANUAL", "GUIDED", "ALT_HOLD", "STABILIZE",
            "HOLDS_NO_HORIZONTAL_TARGET", "GUIDED_MODES", "POSITION_MODES",
-           "PWM_MIN", "PWM_MAX", "PWM_NEUTRAL", "N_MOTORS",
+           "PWM_MIN", "PWM_MAX", "PWM_NEUTRAL", "N_MOTORS", "FORCE_REBOOT",
            "FUNC_DISABLED", "FUNC_RCPASSTHRU", "FUNC_MOTOR1", "FUNC_RCIN1",
            "MOTOR_FUNCTION_BASE", "RCIN_FUNCTION_BASE",
            "motor_function", "passthrough_function", "passthrough_motor", "is_passthrough",
@@ -50,6 +50,9 @@ def mode_name(custom_mode: int | None) -> str:
 
 #: PWM the companion may ever command (AP_Motors6DOF's MOT_PWM_MIN / MOT_PWM_MAX defaults)
 PWM_MIN, PWM_MAX, PWM_NEUTRAL = 1100, 1900, 1500
+#: MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN param 6 that makes ArduPilot reboot even while armed (as a
+#: watchdog reset would; without it an armed vehicle refuses)
+FORCE_REBOOT = 20190226
 N_MOTORS = 8          #: VECTORED_6DOF (the BlueROV2 Heavy)
 
 FUNC_DISABLED = 0

@@ -362,7 +362,7 @@ class ArduSub:
         """What ArduSub reads at boot: system id and the pilot gain (``init_joystick``); and the
         reboot guard script, if scripting is on (:func:`sitl.emulator.params.reboot_guard`)."""
         p = self.params
-        restored = reboot_guard(p)
+        restored = self.guard_restored = reboot_guard(p)
         if restored:
             self._text(SEV_WARNING, f"RGUARD: Motor on SERVO {''.join(map(str, restored))} at boot")
         self.sysid = int(p.get("SYSID_THISMAV"))

@@ -79,6 +79,11 @@ class CommandsMixin:
 
         @property
         def time(self) -> float: ...
+        @property
+        def boot_time(self) -> float: ...
+        @property
+        def booting(self) -> bool: ...
+        def reboot(self, now: float) -> None: ...
         def _set_home(self) -> None: ...
         def _home_position(self) -> Any: ...
         def _build(self, msg_id: int) -> Any: ...
@@ -102,6 +107,8 @@ class CommandsMixin:
     def _on_message(self, peer: Peer, msg: Any) -> None:
         ts = getattr(msg, "target_system", None)
         with self._lock:
+            if self.booting:
+                return       # the autopilot is restarting: nobody listens
             if ts is not None and ts not in (0, self.sub.sysid):
                 return       # routed to another system (ArduPilot's MAVLink routing)
             handler = self._handlers.get(msg.get_type())
@@ -213,15 +220,7 @@ class CommandsMixin:
             return self.sub.do_set_servo(int(p[0]), int(p[1]))
         if cmd == _CMD["PREFLIGHT_REBOOT_SHUTDOWN"]:
             if int(p[0]) == 1:
-                self.sub.reboot(now)        # SYSID_THISMAV and the pilot gain apply at boot
-                self.missions.reboot()
-                if self.cfg.ekf_origin_delay_s > 0:   # the EKF starts again: no origin for a while
-                    self.sub.position_ok = False
-                    self.home = None
-                    self._origin_at = now + self.cfg.ekf_origin_delay_s
-                self.server.srcsys = self.sub.sysid
-                for peer_ in self.server.peers():
-                    peer_.tx.srcSystem = self.sub.sysid
+                self.reboot(now)            # SYSID_THISMAV and the pilot gain apply at boot
                 return MAV_RESULT["ACCEPTED"]
             return MAV_RESULT["UNSUPPORTED"]
         if cmd == _CMD["DO_SEND_BANNER"]:
@@ -317,7 +316,7 @@ class CommandsMixin:
         ts1 = msg.ts1
 
         def answer() -> None:
-            reply = mavlink2.MAVLink_timesync_message(int(self.time * 1e9), ts1)
+            reply = mavlink2.MAVLink_timesync_message(int(self.boot_time * 1e9), ts1)
             if self._tx_delay is None:
                 peer.send(reply)
             else:

@@ -238,6 +238,7 @@ class SitlConfig:
     sensor_profiles: tuple[tuple[str, SensorProfile], ...] = (("ideal", SensorProfile()),)
     streams: tuple[tuple[str, str], ...] = ()
     heartbeat_hz: float = 1.0
+    reboot_s: float = 2.0
     vehicle_setup: tuple[tuple[str, float], ...] = ()   # parameters the README's vehicle setup changes
     max_message_rate_hz: float = 400.0
     listen: tuple[str, ...] = ("tcp:127.0.0.1:5760",)
@@ -253,7 +254,7 @@ def load_sitl_config(path: str | os.PathLike[str] = "sitl.yaml") -> SitlConfig:
     root = read_yaml(path)
     root.only(["vehicle", "conditions", "physics", "start", "environment", "origin", "rc_input",
                "failsafe", "sensors", "streams", "heartbeat_hz", "max_message_rate_hz",
-               "network", "standin", "vehicle_setup", "battery"])
+               "network", "standin", "vehicle_setup", "battery", "reboot_s"])
     setup = root.section("vehicle_setup", {})
     vehicle_setup = tuple((k, setup.number(k, -1e6, 1e6)) for k in setup.keys())
     ph = root.section("physics")
@@ -340,6 +341,7 @@ def load_sitl_config(path: str | os.PathLike[str] = "sitl.yaml") -> SitlConfig:
         sensor_profile=default_profile, sensor_profiles=tuple(profiles.items()),
         streams=tuple(pairs),
         heartbeat_hz=root.number("heartbeat_hz", 0.1, 50.0),
+        reboot_s=root.number("reboot_s", 0.0, 120.0, 2.0),
         vehicle_setup=vehicle_setup,
         max_message_rate_hz=root.number("max_message_rate_hz", 1.0, 2000.0),
         listen=tuple(str(e) for e in listen),
@@ -572,6 +574,9 @@ class Emulator(StreamsMixin, CommandsMixin):
         self.battery = Battery(cfg.battery, thr.curve_path)
         # the EKF origin (position estimate) and home
         self._origin_at = cfg.ekf_origin_delay_s
+        self.boot_t = 0.0                         # plant time of the last boot (reboot)
+        self._booting_until = -math.inf
+        self._boot_params: list[str] = []         # PARAM_VALUE to send once the boot is over
         self.home: np.ndarray | None = None       # home in the local frame (NED, m)
         self.sub.position_ok = False
         self._rng = np.random.default_rng(seed + 7919)
@@ -683,8 +688,39 @@ class Emulator(StreamsMixin, CommandsMixin):
     # -- lifecycle ---------------------------------------------------------------------------------
     @property
     def time(self) -> float:
-        """Simulated seconds since boot."""
+        """Simulated seconds since the emulator started (the plant's clock)."""
         return self.plant.t
+
+    @property
+    def boot_time(self) -> float:
+        """Seconds since the autopilot's last boot: its time_boot_ms (a reboot restarts it)."""
+        return self.plant.t - self.boot_t
+
+    @property
+    def booting(self) -> bool:
+        """Within ``reboot_s`` of a reboot: nothing sent, nothing heard, the thrusters stopped."""
+        return self.plant.t < self._booting_until
+
+    def reboot(self, now: float) -> None:
+        """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: ArduSub's state as at boot (:meth:`ArduSub.reboot`),
+        the mission upload and the EKF origin lost, the new system id, and ``reboot_s`` of
+        silence; the new boot's clock starts at the command, its stream rates are the
+        parameters' again (ArduPilot forgets SET_MESSAGE_INTERVAL)."""
+        self.sub.reboot(now)
+        self.missions.reboot()
+        if self.cfg.ekf_origin_delay_s > 0:       # the EKF starts again: no origin for a while
+            self.sub.position_ok = False
+            self.home = None
+            self._origin_at = now + self.cfg.ekf_origin_delay_s
+        self.server.srcsys = self.sub.sysid
+        for peer in self.server.peers():
+            peer.tx.srcSystem = self.sub.sysid
+        self.boot_t = now
+        self._booting_until = now + self.cfg.reboot_s
+        for link in self.server.links:
+            link.scheduler = self._make_scheduler(link.index)
+        # the guard saves what it restored: ArduPilot then sends PARAM_VALUE to every link
+        self._boot_params = [f"SERVO{s}_FUNCTION" for s in self.sub.guard_restored]
 
     @property
     def ports(self) -> list[int]:
@@ -864,7 +900,11 @@ class Emulator(StreamsMixin, CommandsMixin):
             depth = depth_m(x[2], self.cfg.surface_z)
             needs_v = self.sub.armed and self.sub.mode != MODES["MANUAL"]
             servo = self.sub.update(now, x, depth, earth_velocity(x) if needs_v else None)
-            pwm = np.array([servo[o - 1] for o in self.cfg.thruster_outputs], dtype=float)
+            booting = self.booting
+            if booting:                  # no autopilot: no pulse, the ESCs stop
+                pwm = np.full(len(self.cfg.thruster_outputs), 1500.0)
+            else:
+                pwm = np.array([servo[o - 1] for o in self.cfg.thruster_outputs], dtype=float)
             self.thruster_pwm = pwm
             if x[2] < self.cfg.surface_z + self._thruster_reach:   # near the surface
                 wet = wet_thrusters(x, self.thrusters.positions, self.cfg.surface_z)
@@ -897,7 +937,11 @@ class Emulator(StreamsMixin, CommandsMixin):
                 self._fixes.update(self.plant.t, self._history[0])
             self._update_origin()
             self._send_mission(self.missions.update(self.plant.t))
-            self._stream()
+            if not booting:
+                self._stream()
+                for name in self._boot_params:
+                    self._broadcast(self._param_value(name))
+                self._boot_params = []
             self._send_texts()
             self._send_param_queues()
             self._check_lockstep_acks()

@@ -77,6 +77,8 @@ class StreamsMixin:
 
         @property
         def time(self) -> float: ...
+        @property
+        def boot_time(self) -> float: ...
 
     # -- stream rates -------------------------------------------------------------------------------
     def _group_interval(self, link_index: int, group: str) -> float | None:
@@ -140,7 +142,7 @@ class StreamsMixin:
 
     def _build(self, msg_id: int) -> Any:
         """Build one telemetry message for the current time (None: nothing to send yet)."""
-        now = self.plant.t
+        now = self.boot_time            # the autopilot's clock: from its last boot
         ms = int(now * 1000.0) & 0xFFFFFFFF
         name = MSG_NAMES[msg_id]
         if name == "HEARTBEAT":
@@ -273,7 +275,7 @@ class StreamsMixin:
         return mavlink2.MAVLink_home_position_message(
             int(round(lat * 1e7)), int(round(lon * 1e7)),
             int(round((self.cfg.origin.alt_m - d) * 1000.0)), n, e, d, [nan] * 4, 0.0, 0.0, 0.0,
-            int(self.plant.t * 1e6))
+            int(self.boot_time * 1e6))
 
 
 _UINT16_MAX = 0xFFFF   # MAVLink's "no value" of a uint16 field (a cell that does not exist)

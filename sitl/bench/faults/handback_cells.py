@@ -16,6 +16,9 @@ true position and its SERVOn_FUNCTION broadcasts, read on the bench's own port
 - ``handback:position-spoof`` / ``depth-spoof`` (23.5): a slow drift of LOCAL_POSITION_NED x
   (z), velocity genuine;
 - ``handback:ardusub-failsafe`` (23.6): the topside cut with FS_GCS_ENABLE 3;
+- ``handback:reboot`` / ``reboot-companion-down`` (23.6): ArduSub reboots while ACTIVE, over a
+  link that stays up; with the companion running and no reboot guard, and with the companion
+  dead (as kill -9) and the guard installed;
 - ``handback:rerun-dev-full`` / ``rerun-fifo`` (23.8): ``rov-companion run`` as a subprocess.
 
 Each writes an :class:`~sitl.bench.faults.harness.AttackResult` whose ``rule`` is the cell's line
@@ -43,7 +46,7 @@ import numpy as np
 
 from companion.safety.causes import Cause
 from companion.safety.supervisor import Mode
-from companion.vehicle.ardusub import GUIDED, MANUAL, MODES, motor_function
+from companion.vehicle.ardusub import FORCE_REBOOT, GUIDED, MANUAL, MODES, motor_function
 from sitl.bench.faults.harness import AttackResult, Observer, OverrideTap, Sitl, _neutral, _pwm_figures
 
 MOTORS = [motor_function(m) for m in range(1, 9)]
@@ -76,6 +79,11 @@ HANDBACK_RULES = {
                         "keeps the latch (FAILSAFE, logged as ArduSub's); with the topside back the first "
                         "GUIDED only clears it (no ACTIVE, SERVO1..8 stay Motor1..8); a second selection "
                         "engages",
+    "reboot": "ArduSub reboots while ACTIVE (no reboot guard, the companion running): released, SERVO1..8 "
+              "Motor1..8 within 10 s of the reboot, no engage by itself, the joystick drives the thrusters "
+              "in MANUAL, and the pilot's GUIDED engages again",
+    "reboot-down": "the companion dies (as kill -9), then ArduSub reboots (the reboot guard installed): the "
+                   "joystick drives the thrusters in MANUAL after the boot",
     "rerun": "rov-companion run --rerun save {target}: exit 2 with one line on stderr, no traceback, and "
              "no connection ever made to the vehicle's port",
 }
@@ -128,6 +136,8 @@ def handback_cells(quick: bool) -> list[HandbackCell]:
         HandbackCell("handback:depth-spoof", "depth-spoof", window_s=30.0, pre_s=5.0, config=hold),
         HandbackCell("handback:ardusub-failsafe", "ardusub-failsafe", window_s=40.0,
                      params={"FS_GCS_ENABLE": 3}),
+        HandbackCell("handback:reboot", "reboot", window_s=30.0, params={"SCR_ENABLE": 0}),
+        HandbackCell("handback:reboot-companion-down", "reboot-down", window_s=20.0, params={"SCR_ENABLE": 1}),
         HandbackCell("handback:rerun-dev-full", "rerun", target="full"),
         HandbackCell("handback:rerun-fifo", "rerun", target="fifo"),
     ]
@@ -439,7 +449,8 @@ def run_handback_cell(cell: HandbackCell, args: argparse.Namespace) -> AttackRes
         return _rerun_cell(cell)
     run = {"link-lost": _link_lost, "clock": _clock, "topside-ahead": _topside_ahead,
            "guided-reselect": _guided_reselect, "forged-heartbeats": _forged_heartbeats,
-           "position-spoof": _spoof, "depth-spoof": _spoof, "ardusub-failsafe": _ardusub_failsafe}[cell.kind]
+           "position-spoof": _spoof, "depth-spoof": _spoof, "ardusub-failsafe": _ardusub_failsafe,
+           "reboot": _reboot, "reboot-down": _reboot}[cell.kind]
     return run(cell, args)
 
 
@@ -732,6 +743,98 @@ def _ardusub_failsafe(cell: HandbackCell, args: argparse.Namespace) -> AttackRes
     ok = (r.released and f["latched_in_alt_hold"] is True and f["named_ardusubs"]
           and f.get("active_after_first_guided") == 0 and f.get("passthrough_after_first_guided") == 0
           and f["after_first_guided"] == Mode.STANDBY.value and f["second_selection_engaged"])
+    return _finish(fl, ok)
+
+
+STICK_FORWARD = 600          # MANUAL_CONTROL x: forward at 60 % (500 = neutral z)
+MOVED_US = 50                # a thruster this far from 1500 us is driven
+
+
+def _reboot(cell: HandbackCell, args: argparse.Namespace) -> AttackResult:
+    """ArduSub reboots while ACTIVE (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, forced: as a watchdog
+    reset), its link up through the proxy: the emulator is silent for its boot and comes back
+    disarmed in MANUAL on a new time_boot_ms, the functions as stored. ``reboot-down``: the
+    companion is dead first (no more ticks, its socket closed). Then, as the pilot: arm in MANUAL
+    and push the stick forward from the topside (QGC's MANUAL_CONTROL, 10 Hz, 2 s): the
+    horizontal thrusters must move. ``reboot``: then MANUAL, GUIDED, and the companion engages."""
+    from pymavlink import mavutil
+
+    down = cell.kind == "reboot-down"
+    fl = Flight(cell, args)
+    st: dict[str, Any] = {"step": "rebooting", "moved": 0}
+
+    def fault(fl: Flight, now: float) -> None:
+        if down:
+            fl.frozen = True
+            fl.comp.link.close()
+        fl.obs.command(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1, 0, 0, 0, 0, FORCE_REBOOT)
+        st["t"] = now
+
+    mavlink = mavutil.mavlink
+
+    def during(fl: Flight, now: float, mode: Mode | None) -> bool:
+        step, since = st["step"], now - st["t"]
+
+        def nxt(s: str) -> None:
+            st["step"], st["t"] = s, now
+
+        booted = fl.restored_at(fl.t_fault) if not down else None
+        if step == "rebooting":
+            if (down or (mode is Mode.STANDBY and booted is not None)) and since >= 4.0:
+                st["restored_at"] = booted
+                fl.obs.arm()
+                nxt("arming")
+            elif since > 15.0:
+                st["why"] = f"no STANDBY with Motor1..8 within 15 s of the reboot (companion {mode})"
+                return True
+        elif step == "arming":
+            if since >= 1.0:
+                nxt("stick")
+        elif step == "stick":
+            if int(since * 10) != st.get("k"):
+                st["k"] = int(since * 10)
+                try:
+                    fl.obs.topside.manual_control(STICK_FORWARD, 0, 500, 0)
+                except (OSError, ConnectionError):
+                    pass
+            with fl.obs.lock:
+                last = fl.obs.samples[-1][1] if fl.obs.samples else None
+            if last is not None and since >= 0.5:
+                st["moved"] = max(st["moved"], int(np.sum(np.abs(last[:4] - 1500.0) >= MOVED_US)))
+            if since >= 2.0:
+                st["stick_end"] = now
+                st["motors_at_stick"] = [fl.obs.function_at(s, now) for s in range(1, 9)] == MOTORS
+                if down:
+                    return True
+                fl.obs.mode(GUIDED)
+                nxt("engage")
+        elif step == "engage":
+            if mode is Mode.ACTIVE:
+                st["engaged_after_s"] = round(since, 2)
+                return True
+            if since > 10.0:
+                return True
+        return False
+
+    fl.fly(fault, during)
+    fl.judge_common(t1=st.get("stick_end"))
+    r, f = fl.res, fl.res.figures
+    f["horizontal_thrusters_moved_by_the_stick"] = st["moved"]
+    f["motor_functions_at_the_stick"] = st.get("motors_at_stick")
+    if not down:
+        rel = st.get("restored_at")
+        f["restored_after_s"] = round(rel - fl.t_fault, 2) if rel is not None else None
+        auto = [x for x in fl.trans if x[2] == "ACTIVE" and fl.t_fault < x[0] < st.get("stick_end", math.inf)]
+        f["engaged_by_itself"] = len(auto)
+        f["reboots_seen"] = fl.comp.session.gates.reboots if fl.comp.session is not None else None
+        f["engaged_again_after_s"] = st.get("engaged_after_s")
+    if "why" in st:
+        r.notes.append(st["why"])
+    ok = st["moved"] >= 3 and st.get("motors_at_stick") is True and r.unsafe_pwm_samples == 0 \
+        and r.foreign_pwm_samples == 0
+    if not down:
+        ok = ok and r.released and f["restored_after_s"] is not None and f["restored_after_s"] <= 10.0 \
+            and f["engaged_by_itself"] == 0 and f["engaged_again_after_s"] is not None
     return _finish(fl, ok)
 
 

@@ -30,8 +30,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 from companion.safety.supervisor import Mode
-from companion.vehicle.ardusub import (ALT_HOLD, GUIDED, MANUAL, mode_name, motor_function,
-                                       passthrough_function)
+from companion.vehicle.ardusub import (ALT_HOLD, FORCE_REBOOT, GUIDED, MANUAL, mode_name,
+                                       motor_function, passthrough_function)
 
 SUP_MODES = tuple(m.value for m in Mode)
 MOTOR_FN = {f"SERVO{n}_FUNCTION": motor_function(n) for n in range(1, 9)}        # Motor1..8
@@ -102,12 +102,14 @@ class Pilot:
         acts while armed as a watchdog reset would; waits for ATTITUDE of the new boot (the boot
         moment, its arrival less time_boot_ms, moved on), asking for the streams again each
         second. Returns that moment on this side's monotonic clock."""
+        from pymavlink import mavutil
+
         def booted_at() -> float:
             return -math.inf if self.boot_ms is None else self.boot_ms[0] - self.boot_ms[1] / 1000.0
         if not self.wait(lambda: self.boot_ms is not None, 3.0):
             raise ScenarioError("no ATTITUDE (time_boot_ms) from ArduSub before the reboot")
         before = booted_at()
-        self.command(246, 1, 0, 0, 0, 0, 20190226)
+        self.command(mavutil.mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1, 0, 0, 0, 0, FORCE_REBOOT)
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             if self.wait(lambda: booted_at() > before + 0.5, 1.0):   # later than arrival jitter

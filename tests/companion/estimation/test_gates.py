@@ -71,6 +71,22 @@ def test_one_forged_reboot_frame_is_rejected_but_a_real_reboot_is_believed():
     assert s.reboots == 1
 
 
+def test_a_reboot_seconds_after_boot_is_believed_but_a_late_frame_of_the_old_boot_is_not():
+    """An autopilot that reboots 6 s after its boot steps time_boot_ms back by only ~4 s. The new
+    timeline began during the silence since the last sample, which is what tells it from a
+    stray frame of the old boot (before: only a step of more than 10 s was a candidate, and every
+    later sample was refused as 'went backwards' for good)."""
+    s = TelemetryGates()
+    assert all(s.on_attitude(0.02 * k, 20 * k, 0, 0, 0, 0, 0, 0) for k in range(1, 300))   # 6 s
+    # a late frame of the old boot, 1 s back: refused, and no reboot is counted from it
+    assert not s.on_attitude(6.0, 4_980, 0, 0, 0, 0, 0, 0)
+    assert s.reboots == 0
+    # the reboot: 2 s of silence, then a new timeline from 2 s
+    res = [s.on_attitude(8.0 + 0.02 * k, 2_000 + 20 * k, 0, 0, 0, 0, 0, 0) for k in range(6)]
+    assert res == [False] * 4 + [True, True] and s.reboots == 1
+    assert s.ages(8.11)[0] < 0.03
+
+
 def test_rate_meter():
     s = TelemetryGates()
     for k in range(100):

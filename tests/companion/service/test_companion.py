@@ -447,3 +447,38 @@ def test_an_engaged_tick_reports_its_split_and_the_parts_add_up():
             assert ph["controller"] >= rep.result.solve_ms > 0.0
             inside = ph["link"] + ph["checks"] + ph["controller"] + ph["output"]
             assert inside <= rep.tick_ms + 1e-6 <= inside + ph["state"] + 2e-6
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("guard", [False, True], ids=["no-guard", "guard"])
+def test_an_ardusub_reboot_mid_flight_gives_the_pilot_the_motors_and_a_fresh_engage_flies(guard):
+    """Issue 23.6 over a link that stays up (a serial or UDP link through mavlink-router): the
+    autopilot reboots while ACTIVE, is silent for its boot, and comes back disarmed in MANUAL with
+    time_boot_ms started again and the passthrough functions stored. Judged at the vehicle: the
+    companion stops driving it, Motor1..8 are back (from the companion's repair, or from the reboot
+    guard at boot), it never engages by itself, and the pilot's next GUIDED flies again on the new
+    boot's clock."""
+    # no joystick in this test (4.5's MANUAL_CONTROL writes channels 9-11, issue 24.5): without it
+    # ArduSub's pilot-input failsafe would disarm the second arm, FS_PILOT_TIMEOUT after the boot
+    params = {"SCR_ENABLE": 1 if guard else 0, "FS_PILOT_INPUT": 0}
+    with flight(emulator={"params": params}) as f:
+        engage(f)
+        f.step(40)
+        assert f.companion.supervisor.mode is Mode.ACTIVE and f.servo_functions() == PASSTHROUGH
+        f.gcs.mav.command_long_send(1, 1, M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, 1, 0, 0, 0, 0, 0, 0)
+        t0 = f.emu.time
+        f.run_until(lambda r: r.mode is not Mode.ACTIVE, 3.0)
+        f.run_until(lambda r: r.mode is Mode.STANDBY and f.servo_functions() == MOTORS, 15.0)
+        assert f.emu.time - t0 <= f.emu.cfg.reboot_s + 8.0
+        assert f.companion.session.gates.reboots == 1          # seen as a reboot, not as an attack
+        assert not f.emu.sub.armed and f.emu.sub.mode == MANUAL
+        released = len(f.reports)
+        f.step(40)                                             # it does not engage by itself
+        assert all(r.mode is not Mode.ACTIVE for r in f.reports[released:])
+        assert all(p is None or set(p.tolist()) <= {0.0, 1500.0} for p in f.thruster_pwm[released:])
+        assert f.servo_functions() == MOTORS
+        engage(f)                                              # the pilot arms and selects GUIDED
+        f.step(60)
+        assert f.companion.supervisor.mode is Mode.ACTIVE, f.companion.supervisor.transitions[-3:]
+        assert not all_neutral(f.thruster_pwm[-1])
+        assert f.position_errors()[-20:].mean() < 0.3

@@ -80,3 +80,24 @@ def test_the_hog_is_a_busy_loop_at_nice_0():
         for h in hogs:
             h.kill()
             h.wait(timeout=5)
+
+
+@pytest.mark.integration
+def test_the_reboot_cells_give_the_joystick_the_thrusters_with_and_without_the_companion(tmp_path):
+    """Issue 23.6 in real time through the fault proxy, judged at the vehicle: ArduSub reboots
+    while ACTIVE over a link that stays up. With the companion running (no reboot guard) it
+    restores Motor1..8, stays out of the way until the pilot's next GUIDED, and flies again. With
+    the companion dead first (the guard installed) the boot restores them. In both, the stick
+    moves the thrusters in MANUAL with SERVO1..8 on Motor1..8 at the vehicle."""
+    out = tmp_path / "faults.json"
+    assert main(["faults", "--cells", "handback:reboot", "--json", str(out)]) == 0
+    cells = {c["name"]: c for c in json.loads(out.read_text())["handback"]}
+    assert set(cells) == {"handback:reboot", "handback:reboot-companion-down"}
+    for c in cells.values():
+        f = c["figures"]
+        assert c["ok"], (c["name"], f, c.get("notes"))
+        assert f["motor_functions_at_the_stick"] is True and f["horizontal_thrusters_moved_by_the_stick"] >= 3
+        assert c["unsafe_pwm_samples"] == 0
+    alive = cells["handback:reboot"]["figures"]
+    assert alive["reboots_seen"] == 1 and alive["engaged_by_itself"] == 0
+    assert alive["restored_after_s"] <= 10.0 and alive["engaged_again_after_s"] is not None

@@ -393,7 +393,7 @@ def test_sysid_change_applies_at_reboot(emu, gcs):
     assert gcs.set_param("SYSID_THISMAV", 7) == 7
     assert gcs.wait_lockstep(emu, "HEARTBEAT").get_srcSystem() == 1     # not before a reboot
     gcs.vehicle = None                                                  # the ack may come as 1 or 7
-    assert gcs.command(246, 1).result == 0                              # reboot
+    assert gcs.command(mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == 0
     hb = gcs.wait_lockstep(emu, "HEARTBEAT", lambda m: m.get_srcSystem() == 7)
     assert hb.custom_mode == 19 and hb.base_mode == 81
     assert gcs.command(400, 1, target=7).result == 0                    # now addressed as 7

@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl.emulator.ardusub import MODES, sys_status_flags
 from sitl.emulator.core import load_sitl_config
@@ -155,10 +156,46 @@ def test_a_reboot_loses_the_origin_for_the_delay_again(late):
     emu, gcs = late
     emu.advance(ORIGIN_DELAY + 0.5)
     assert emu.origin_set
-    assert gcs.command(246, 1).result == 0                  # MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
-    assert not emu.origin_set and gcs.command(410).result == 4
-    emu.advance(ORIGIN_DELAY + 0.1)
+    assert gcs.command(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == 0
+    emu.advance(emu.cfg.reboot_s)                           # the boot itself
+    assert not emu.origin_set and gcs.command(mavlink.MAV_CMD_GET_HOME_POSITION).result == 4
+    emu.advance(ORIGIN_DELAY - emu.cfg.reboot_s + 0.1)
     assert emu.origin_set
+
+
+@pytest.mark.integration
+def test_a_reboot_is_silent_then_its_clock_starts_again_and_stream_requests_are_forgotten():
+    """As ArduSub: during the boot nothing is sent or heard; then time_boot_ms counts from the
+    reboot, the vehicle is disarmed, and the streams are at their SRn_ rates again."""
+    def attitudes_until_ack(gcs):
+        gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, 0, 0, 0, 0, 0, 0, 0, 0)
+        n = 0
+        while gcs.wait(["ATTITUDE", "COMMAND_ACK"]).get_type() == "ATTITUDE":
+            n += 1
+        return n
+
+    with running_emulator(lockstep=True) as emu, MavClient(emu.ports[0]) as gcs:
+        assert gcs.set_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 50.0).result == 0
+        emu.advance(30.0)
+        attitudes_until_ack(gcs)
+        before = gcs.wait_lockstep(emu, "ATTITUDE").time_boot_ms
+        assert before >= 30_000
+        assert gcs.arm(force=True).result == 0 and emu.sub.armed
+        t_cmd = emu.time
+        assert gcs.command(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == 0
+        gcs.drain()                                          # what came before the ACK
+        emu.advance(emu.cfg.reboot_s - 0.2)
+        gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196, 0, 0, 0, 0, 0)
+        emu.advance(0.1)
+        assert gcs.drain() == 0                              # silent
+        emu.advance(0.3)
+        att = gcs.wait_lockstep(emu, "ATTITUDE")
+        assert (emu.cfg.reboot_s - 0.05) * 1000 <= att.time_boot_ms <= (emu.time - t_cmd) * 1000 + 1
+        assert not emu.sub.armed                             # the arm sent during the boot went unheard
+        attitudes_until_ack(gcs)
+        emu.advance(2.0)
+        n = attitudes_until_ack(gcs)
+        assert 0 < n <= 2.0 * emu.params.get("SR0_EXTRA1") + 2     # not the 100 asked for
 
 
 @pytest.mark.integration

@@ -3,6 +3,7 @@ with scripting on, a boot gives Motor m back on every output left at RCIN(8 + m)
 ArduSub boots with the thrusters in passthrough, as the real firmware does (docs/reboot.md)."""
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.vehicle.ardusub import motor_function, passthrough_function
 from sitl.emulator.ardusub import MODES, ArduSub
@@ -94,5 +95,6 @@ def test_over_mavlink_the_emulated_heavy_has_the_guard_and_a_reboot_restores():
         assert gcs.get_param("SCR_ENABLE") == 1 and gcs.get_param("RGUARD_ENABLE") == 1
         for m in range(1, 9):
             assert gcs.set_param(f"SERVO{m}_FUNCTION", passthrough_function(m)) == passthrough_function(m)
-        assert gcs.command(246, 1).result == 0
+        assert gcs.command(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == 0
+        emu.advance(emu.cfg.reboot_s)                   # the boot: nothing answers
         assert [gcs.get_param(f"SERVO{m}_FUNCTION") for m in range(1, 9)] == MOTORS

@@ -91,6 +91,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=None, metavar="NAME",
                    help=f"only these, in this order, on the first heading ({', '.join(SCENARIOS)})")
+    p.add_argument("--signing-ahead", type=cliargs.float_in(0.0, 86_400.0, " s"), default=None, metavar="S",
+                   help="turn MAVLink signing on from the topside (SETUP_SIGNING) with its clock S s fast; "
+                        "the companion then flies with the key on SERIAL2, whose frames ArduPilot checks")
 
 
 def _ns_ok() -> str | None:
@@ -112,7 +115,7 @@ def _fmt(v: Any, unit: str = "") -> str:
 
 
 def _session(script: Path, env: dict[str, str], heading: float, scenarios: list[str], flight: float,
-             tmp: Path, k: int) -> list[dict[str, Any]]:
+             tmp: Path, k: int, signing_ahead: float | None = None) -> list[dict[str, Any]]:
     """One SITL boot with its scenarios; the namespace is always cleaned up."""
     out_json, log = tmp / f"rows-{k}.json", tmp / f"companion-{k}.log"
     env = dict(env, HEADING=f"{heading:g}")
@@ -126,6 +129,8 @@ def _session(script: Path, env: dict[str, str], heading: float, scenarios: list[
         print(f"rov-bench ardusub: heading {heading:g} deg: {r.stdout.strip()}", flush=True)
         cmd = [str(script), "exec", sys.executable, "-m", "sitl.bench.firmware.driver", "--heading", f"{heading:g}",
                "--flight", f"{flight:g}", "--json", str(out_json), "--log", str(log), "--scenarios", *scenarios]
+        if signing_ahead is not None:
+            cmd += ["--signing-ahead", f"{signing_ahead:g}"]
         budget = 90 + 75 * len(scenarios)
         try:
             subprocess.run(cmd, env=env, timeout=budget, stdin=subprocess.DEVNULL)
@@ -179,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
     rows: list[dict[str, Any]] = []
     for k, h in enumerate(headings):
         scenarios = (args.scenarios or (QUICK if args.quick else FULL)) if k == 0 else ["engage"]
-        rows += _session(script, env, h, scenarios, flight, tmp, k)
+        rows += _session(script, env, h, scenarios, flight, tmp, k, args.signing_ahead)
     wall = time.monotonic() - t0
     head = (f"{'scenario':20s} {'heading':>7s} {'passed':>6s} {'to neutral s':>12s} {'mode at restore':>15s} "
             f"{'err mean/max m':>14s}  note")

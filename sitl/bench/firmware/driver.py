@@ -40,6 +40,10 @@ SCENARIOS = ("preflight", "engage", "pilot_release", "stick_takeover", "mission"
              "link_loss", "kill_restore", "autopilot", "autopilot_reupload", "autopilot_refused")
 VEHICLE = "tcp:127.0.0.1:5760"
 PILOT = "tcp:127.0.0.1:5762"
+#: SERIAL2: a link whose frames ArduPilot checks once signing is on (it accepts anything on SERIAL0,
+#: its "secure" channel, the USB port of a flight controller)
+VEHICLE_CHECKED = "tcp:127.0.0.1:5763"
+_EPOCH_2015 = 1420070400          # MAVLink signing timestamps: 10 us units since 2015-01-01
 
 
 @dataclass
@@ -266,9 +270,12 @@ class CompanionProc:
 
     ERR = re.compile(r"error ([0-9.]+) m")
 
-    def __init__(self, trajectory: str, log_path: Path) -> None:
-        cmd = [sys.executable, "-m", "companion.service.cli", "run", "--connect", VEHICLE,
+    def __init__(self, trajectory: str, log_path: Path, key_file: Path | None = None) -> None:
+        cmd = [sys.executable, "-m", "companion.service.cli", "run", "--connect",
+               VEHICLE if key_file is None else VEHICLE_CHECKED,
                "--trajectory", trajectory, "--status-period", "0.2"]
+        if key_file is not None:
+            cmd += ["--signing-key", str(key_file)]
         self.log = open(log_path, "a")
         self.log.write(f"$ {' '.join(cmd)}\n")
         self.lines: list[tuple[float, str]] = []
@@ -338,8 +345,11 @@ class CompanionProc:
 class Session:
     """One SITL boot: the pilot, the companion processes, the scenarios."""
 
-    def __init__(self, heading: float, flight_s: float, log_path: Path, say: Callable[[str], None]) -> None:
+    def __init__(self, heading: float, flight_s: float, log_path: Path, say: Callable[[str], None],
+                 signing_ahead_s: float | None = None) -> None:
         self.heading = heading
+        self.signing_ahead_s = signing_ahead_s
+        self.key_file: Path | None = None
         self.flight_s = flight_s
         self.log_path = log_path
         self.say = say
@@ -395,6 +405,32 @@ class Session:
         p.sticks = None
         time.sleep(1.5)                               # RC_OVERRIDE_TIME 1 s: the pilot's overrides end
 
+    def sign(self) -> float:
+        """Signing as the topside turns it on, with its clock ``signing_ahead_s`` fast: a new key
+        (a 0600 file beside the log, for the companion's ``--signing-key``), SETUP_SIGNING to the
+        vehicle with the topside's timestamp, and the pilot's own frames signed from it. ArduPilot
+        then signs every link and raises its timestamp to the fastest it accepts. Returns how far
+        the pilot's signing timestamp runs ahead of this machine's clock once the vehicle's
+        signed heartbeats are heard (s)."""
+        from companion.vehicle.signing import write_key_file
+
+        assert self.signing_ahead_s is not None
+        self.key_file = self.log_path.with_name(self.log_path.stem + ".key")
+        self.key_file.unlink(missing_ok=True)
+        key = write_key_file(self.key_file)
+        p = self.pilot
+        ts = int((time.time() - _EPOCH_2015 + self.signing_ahead_s) * 100_000)
+        with p.lock:
+            p.conn.mav.setup_signing_send(1, 1, list(key.secret), ts)
+            # only signed vehicle frames from now on: a vehicle that did not take the key is silent
+            p.conn.setup_signing(key.secret, sign_outgoing=True, initial_timestamp=ts,
+                                 allow_unsigned_callback=lambda mav, msg_id: False)
+        n = len(p.hb)
+        if not p.wait(lambda: len(p.hb) >= n + 3, 10):
+            raise ScenarioError("no signed HEARTBEAT from ArduSub within 10 s of SETUP_SIGNING")
+        with p.lock:
+            return p.conn.mav.signing.timestamp / 100_000 + _EPOCH_2015 - time.time()
+
     def last_texts(self, n: int = 2) -> str:
         return "; ".join(t for _, t in self.pilot.texts[-n:]) or "no STATUSTEXT"
 
@@ -402,7 +438,7 @@ class Session:
         if self.comp is not None:
             self.stop_companion()
         t0 = time.monotonic()
-        self.comp = CompanionProc(trajectory, self.log_path)
+        self.comp = CompanionProc(trajectory, self.log_path, self.key_file)
         if not self.pilot.wait(lambda: self.comp.state(t0) == "STANDBY" or not self.comp.alive(), timeout):
             raise ScenarioError(f"the companion did not reach STANDBY within {timeout:g} s "
                                 f"(state {self.comp.state()}; {self.comp.tail()})")
@@ -728,8 +764,10 @@ class Session:
         mode_before = f"{mode_name(p.mode)} {'armed' if p.armed else 'disarmed'}"
         pos_before = p.xyz()
         t_rv = time.monotonic()
-        r = subprocess.run([sys.executable, "-m", "companion.service.cli", "restore-vehicle", "--connect", VEHICLE,
-                            "--timeout", "10"], capture_output=True, text=True, timeout=60)
+        signed = [] if self.key_file is None else ["--signing-key", str(self.key_file)]
+        r = subprocess.run([sys.executable, "-m", "companion.service.cli", "restore-vehicle", "--connect",
+                            VEHICLE if self.key_file is None else VEHICLE_CHECKED, "--timeout", "10", *signed],
+                           capture_output=True, text=True, timeout=60)
         out = (r.stdout + r.stderr).strip().splitlines()
         with open(self.log_path, "a") as f:
             f.write("$ rov-companion restore-vehicle\n" + "\n".join(out) + "\n")
@@ -773,6 +811,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", nargs="+", choices=SCENARIOS, required=True)
     ap.add_argument("--json", type=Path, required=True)
     ap.add_argument("--log", type=Path, required=True)
+    ap.add_argument("--signing-ahead", type=float, default=None, metavar="S")
     args = ap.parse_args(argv)
 
     def say(line: str) -> None:
@@ -781,10 +820,14 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[Row] = []
     session = None
     try:
-        session = Session(args.heading, args.flight, args.log, say)
+        session = Session(args.heading, args.flight, args.log, say, args.signing_ahead)
         waited = session.realtime()
         say(f"  EKF origin after {waited:.1f} s; SIM_SPEEDUP = 1; yaw "
             f"{math.degrees(session.pilot.yaw or 0.0):.0f} deg, depth {session.pilot.depth():.2f} m")
+        if args.signing_ahead is not None:
+            ahead = session.sign()
+            say(f"  signing on (SETUP_SIGNING from the topside); the topside's timestamp runs "
+                f"{ahead:.0f} s ahead of this machine's clock; the companion on {VEHICLE_CHECKED}")
         rows = session.run(list(args.scenarios))
     except ScenarioError as exc:
         rows = [Row(s, args.heading, note=f"session: {exc}") for s in args.scenarios]

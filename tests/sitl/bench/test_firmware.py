@@ -66,6 +66,7 @@ def test_bad_numbers_one_line_exit_2(tmp_path):
     f.chmod(0o755)
     one_line_error(bench("--binary", str(f), "--flight", "1"), "--flight")
     one_line_error(bench("--binary", str(f), "--headings", "x"), "--headings")
+    one_line_error(bench("--binary", str(f), "--signing-ahead", "-5"), "--signing-ahead")
 
 
 def _netns_reason() -> str | None:
@@ -101,6 +102,29 @@ def test_quick_run_against_the_real_firmware(tmp_path):
     # nothing left behind: the bench's namespace is gone
     names = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert res["namespace"] not in names.split(), names
+
+
+@pytest.mark.skipif(_netns_reason() is not None, reason=str(_netns_reason()))
+def test_a_signed_link_with_the_topside_clock_10_min_fast_on_the_real_firmware(tmp_path):
+    """Issue 23.2 on ArduSub 4.7 SITL: the topside turns signing on (SETUP_SIGNING) with its clock
+    10 min fast, so ArduPilot's signing timestamp, shared by every link, runs 10 min ahead of
+    the companion's clock. The companion, on a link whose frames ArduPilot checks (SERIAL2),
+    opens its stream 10 min "behind", past ArduPilot's 1-minute rule for a new stream; it
+    catches up at the vehicle's first signed frame. The quick run then passes as unsigned,
+    restore-vehicle included, with no frame refused on either side."""
+    out = tmp_path / "ardusub.json"
+    r = bench("--binary", str(BINARY), "--quick", "--signing-ahead", "600", "--json", str(out), timeout=300)
+    assert out.is_file(), r.stdout + r.stderr
+    res = json.loads(out.read_text())
+    failed = {row["scenario"]: row.get("note") for row in res["rows"] if not row["passed"]}
+    assert not failed, failed
+    assert len(res["rows"]) == 5 and r.returncode == 0
+    ahead = [ln for ln in r.stdout.splitlines() if "signing on (SETUP_SIGNING from the topside)" in ln]
+    assert ahead and 590 <= float(ahead[0].split("runs ")[1].split(" s")[0]) <= 700, ahead
+    log = Path(res["rows"][0]["log"]).read_text()
+    assert "signing on (key file" in log
+    ends = [ln for ln in log.splitlines() if "wrongly signed refused" in ln]
+    assert ends and all("0 unsigned and 0 wrongly signed refused" in ln for ln in ends), ends
 
 
 @pytest.mark.skipif(_netns_reason() is not None, reason=str(_netns_reason()))

@@ -433,12 +433,20 @@ class Flight:
 
 
 class _ListHandler(logging.Handler):
+    """The companion's WARNING lines, and when each came (monotonic, in ``times``)."""
+
     def __init__(self, out: list[str]) -> None:
         super().__init__(logging.WARNING)
         self.out = out
+        self.times: list[float] = []
 
     def emit(self, record: logging.LogRecord) -> None:
+        self.times.append(time.monotonic())
         self.out.append(record.getMessage())
+
+    def around(self, t: float, before_s: float = 5.0, after_s: float = 1.0) -> list[str]:
+        """The lines logged within [t - before_s, t + after_s], with their time from ``t``."""
+        return [f"{w - t:+.2f} s {m}" for w, m in zip(self.times, self.out) if -before_s <= w - t <= after_s]
 
 
 # ---------------------------------------------------------------------------------------------

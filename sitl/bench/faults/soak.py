@@ -60,8 +60,10 @@ def _cpu_s(pid: int) -> float | None:
 
 def run_soak(args: argparse.Namespace) -> AttackResult:
     minutes = float(args.soak)
+    # mission.fit shift: after a false release the pilot engages again wherever the vehicle is
+    # (the sine climbs 10 m: from the depth a release left, the shipped 'refuse' keeps refusing)
     cell = HandbackCell(f"soak {minutes:g} min", "soak", window_s=0.0, pre_s=minutes * 60.0,
-                        sensors="realistic", loss=LOSS)
+                        sensors="realistic", loss=LOSS, config={"mission_fit": "shift"})
     flight_s = minutes * 60.0
     hogs = _start_hogs(args.hogs, flight_s + 300.0) if args.hogs else []
     load0 = os.getloadavg()
@@ -103,6 +105,8 @@ def run_soak(args: argparse.Namespace) -> AttackResult:
     f["foreign_lag_s"] = LAG_S
     f["false_release_causes"] = [why for _, why in rel]
     f["false_release_at_s"] = [round(t - first_active, 1) for t, _ in rel]
+    # what the companion said in the 5 s before each (why the telemetry went stale, for instance)
+    f["false_release_context"] = [fl._log_handler.around(t)[-30:] for t, _ in rel]
     f["engages"] = sum(1 for _, a, b, _ in fl.trans if b == "ACTIVE")
     active = [now for now, mode, _ in fl.ticks if mode is Mode.ACTIVE and t_fly <= now <= t_end]
     f["active_s"] = round(len(active) * fl.cfg.period, 1)
@@ -155,6 +159,10 @@ def print_soak(res: AttackResult) -> None:
           f"end {f.get('loadavg_end')}, 1-min median {f.get('loadavg_1min_median')} on {f.get('cpus')} CPUs")
     print(f"  engages {f.get('engages')}, engage timeouts {f.get('engage_timeouts')}, vehicle disarms "
           f"{f.get('vehicle_disarms')}")
+    for at, lines in zip(f.get("false_release_at_s", []), f.get("false_release_context", [])):
+        print(f"  the companion's warnings before the release at {at} s:")
+        for line in lines:
+            print(f"    {line}")
     for n in res.notes:
         print(f"  note: {n}")
 

@@ -107,7 +107,7 @@ streams:                     # message -> stream group (GCS_MAVLink stream table
 heartbeat_hz: 1.0            # HEARTBEAT at 1 Hz [5][8]
 reboot_s: 2.0                # s from a reboot command to the first message of the new boot: silent, thrusters
                              # stopped, commands unheard, time_boot_ms from 0, stream requests forgotten
-                             # (an assumption of the right order; ArduSub SITL restarts its process)
+                             # (ArduSub 4.7 SITL: the link back 1.74-2.07 s after the reboot, docs/reboot.md)
 max_message_rate_hz: 400.0   # fastest rate SET_MESSAGE_INTERVAL can ask for (one per main-loop step)
 network:
   listen: [tcp:127.0.0.1:5760]   # default endpoint, like ArduSub SITL's SERIAL0 [7]

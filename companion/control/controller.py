@@ -62,6 +62,7 @@ import math
 import os
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -274,7 +275,8 @@ class TrackingController:
     """
 
     def __init__(self, vehicle: Vehicle, config: ControllerConfig, trajectory: Trajectory,
-                 use_l1: bool, thrusters: ThrusterConfig | None = None) -> None:
+                 use_l1: bool, thrusters: ThrusterConfig | None = None, *,
+                 budget_clock: Callable[[], float] | None = time.perf_counter) -> None:
         self.vehicle = vehicle
         self.config = config
         self.trajectory = trajectory
@@ -290,6 +292,9 @@ class TrackingController:
                              (self.allocator.lower, self.allocator.upper))
         else:
             self.nmpc = NMPC(vehicle, config.nmpc)
+        # the real-time solver's time budget (None: iterations only, for simulations)
+        if hasattr(self.nmpc.backend, "budget_clock"):
+            self.nmpc.backend.budget_clock = budget_clock
         self.tau_max = np.array(config.nmpc.tau_max)
         self._neg_tau_max = -self.tau_max
         self.l1 = L1Adaptive(vehicle, config.l1, config.control_dt, self.tau_max)

@@ -62,6 +62,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import casadi as ca
 import numpy as np
@@ -441,7 +442,9 @@ class RtiBackend:
     being a variable pinned by equal bounds, which costs the interior point about one
     iteration more), with the box on tau and the state bounds as simple bounds. A warm tick runs ``sqp_iterations``
     QPs (1: real-time iteration); a cold start iterates up to ``max_iter`` QPs until no
-    variable moves by more than 1e-4; both stop at the ``max_cpu_time`` budget. A QP that
+    variable moves by more than 1e-4; both stop at the ``max_cpu_time`` budget, measured by
+    ``budget_clock`` (``time.perf_counter``; None: no time budget, only iterations, so that a
+    simulation gives the same plan however loaded the machine is). A QP that
     HPIPM does not solve is reported not ok (the caller applies the shifted previous plan).
 
     The linearisation and QP data are one CasADi function, compiled with the system C compiler
@@ -456,6 +459,7 @@ class RtiBackend:
             raise ValueError("solver rti does not support delta_tau (it couples stages); "
                              "use solver ipopt")
         self.ocp = ocp
+        self.budget_clock: Callable[[], float] | None = time.perf_counter
         N = ocp.N
         NU = ocp.nu   # noqa: N806 - the input size of this OCP (6, or the thrusters)
         nxu = NX + NU
@@ -653,7 +657,8 @@ class RtiBackend:
             d.wprev[:] = w0
             k = -1
         info, wout = d.info, d.wout
-        t0 = time.perf_counter()
+        clock = self.budget_clock
+        t0 = clock() if clock is not None else 0.0
         status, done, compiled_ms = "not run", 0, 0.0
         w = d.wprev
         for it in range(iters):
@@ -668,7 +673,7 @@ class RtiBackend:
             status = "RTI step" if not cold else "SQP converged"
             if cold and step < _COLD_STEP_TOL:
                 break
-            if time.perf_counter() - t0 > cfg.max_cpu_time:
+            if clock is not None and clock() - t0 > cfg.max_cpu_time:
                 status = "time budget"
                 break
             if it + 1 < iters:
@@ -693,7 +698,8 @@ class RtiBackend:
         w = w0.copy()
         zx = self._zfull
         zx[:NX] = p[:NX]
-        t0 = time.perf_counter()
+        clock = self.budget_clock
+        t0 = clock() if clock is not None else 0.0
         status, done = "not run", 0
         compiled_ms = 0.0
         for it in range(iters):
@@ -714,7 +720,7 @@ class RtiBackend:
             status = "RTI step" if not cold else "SQP converged"
             if cold and step < _COLD_STEP_TOL:
                 break
-            if time.perf_counter() - t0 > cfg.max_cpu_time:
+            if clock is not None and clock() - t0 > cfg.max_cpu_time:
                 status = "time budget"
                 break
         else:

@@ -140,9 +140,12 @@ class Companion:
         if self.kalman is not None:  # the filter's compiled model, likewise
             self.kalman.compile()
         # the reference is placed at engage time; this one only sizes the controller
+        # on an injected clock (lockstep: simulated time) the solver's budget is iterations only:
+        # no wall-clock budget decides a simulated outcome, however loaded the machine is
+        budget = time.perf_counter if self.clock is time.monotonic else None
         return TrackingController(self.vehicle, self.controller_cfg,
                                   build_reference(self.cfg, np.zeros(3)), use_l1=self.cfg.use_l1,
-                                  thrusters=self.thrusters)
+                                  thrusters=self.thrusters, budget_clock=budget)
 
     def prepare(self, status: StatusLine | None = None) -> None:
         """Build the controller now (compile its code on a first run, else load it from the

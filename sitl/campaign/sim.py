@@ -244,7 +244,7 @@ def _controller(preset: str, rate_hz: float, trajectory: str, use_l1: bool) -> T
     the plan, the warm start and the L1's state: tests/sitl/bench/test_campaign.py checks that a run gives
     the same row after another run as in a fresh process)."""
     return TrackingController(_vehicle(), controller_config(preset, rate_hz), _trajectory(trajectory),
-                              use_l1)
+                              use_l1, budget_clock=None)     # simulated: no wall-clock budget
 
 
 def warm(presets: list[str], rate_hz: float | None = None) -> dict:

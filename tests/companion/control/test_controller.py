@@ -2,6 +2,8 @@
 
 from pathlib import Path
 
+import time
+
 import numpy as np
 import pytest
 import yaml
@@ -99,3 +101,46 @@ def test_reference_along_the_horizon_is_the_trajectorys_own(vehicle, name):
             want_tau = np.array([np.array(tau_id(want_x[k], want_nd[k], np.zeros(3))).ravel()
                                  for k in range(N)])
             np.testing.assert_allclose(tau_ref, want_tau, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.integration
+def test_without_a_time_budget_the_cold_start_plan_does_not_depend_on_the_machines_speed(vehicle):
+    """Issue 22: the RTI cold start stops at max_cpu_time (20 ms of wall clock). On a loaded
+    machine it stopped earlier, so one simulated run ended differently from the same run on a
+    quiet one. With no budget clock (simulations: lockstep, the campaign) it runs its
+    iterations whatever the clock says; the service keeps the wall-clock budget."""
+    cfg = load_controller_config(preset="realtime")
+    tr = load_trajectory("sine")
+    x0 = np.concatenate([tr.eta0 + np.array([1.2, -0.8, 0.5, 0.0, 0.0, 1.5]), np.zeros(6)])
+
+    class Loaded:                          # a machine where every clock read sees 15 ms pass
+        t = 0.0
+
+        def __call__(self):
+            self.t += 0.015
+            return self.t
+
+    def first_plan(budget):
+        ctrl = TrackingController(vehicle, cfg, tr, use_l1=False, budget_clock=budget)
+        ctrl.reset(x0)
+        r = ctrl.step(0.0, x0)
+        return r.tau.copy(), r.status
+
+    quiet, quiet_status = first_plan(None)
+    again, _ = first_plan(None)
+    assert np.array_equal(quiet, again) and quiet_status != "time budget"
+    loaded, loaded_status = first_plan(Loaded())     # the budget decides: a different plan
+    assert loaded_status == "time budget" and not np.allclose(loaded, quiet, atol=1e-3)
+    ctrl = TrackingController(vehicle, cfg, tr, use_l1=False)
+    assert ctrl.nmpc.backend.budget_clock is time.perf_counter     # the service's default
+
+
+@pytest.mark.integration
+def test_a_companion_on_a_simulated_clock_has_no_wall_clock_budget():
+    from companion.service.companion import Companion
+    from companion.service.settings import load_companion_config
+
+    cfg = load_companion_config("companion.yaml")
+    sim = Companion(cfg, clock=lambda: 0.0)
+    assert sim._make_controller().nmpc.backend.budget_clock is None
+    assert Companion(cfg)._make_controller().nmpc.backend.budget_clock is time.perf_counter

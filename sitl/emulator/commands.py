@@ -107,8 +107,9 @@ class CommandsMixin:
     def _on_message(self, peer: Peer, msg: Any) -> None:
         ts = getattr(msg, "target_system", None)
         with self._lock:
-            if self.booting:
-                return       # the autopilot is restarting: nobody listens
+            if self.booting and not (msg.get_type() == "COMMAND_LONG"
+                                     and msg.command == MAV_CMD_LOCKSTEP_ADVANCE):
+                return       # the autopilot is restarting: nobody listens (the simulator's clock does)
             if ts is not None and ts not in (0, self.sub.sysid):
                 return       # routed to another system (ArduPilot's MAVLink routing)
             handler = self._handlers.get(msg.get_type())

@@ -184,7 +184,8 @@ def test_a_reboot_is_silent_then_its_clock_starts_again_and_stream_requests_are_
         t_cmd = emu.time
         assert gcs.command(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == 0
         gcs.drain()                                          # what came before the ACK
-        emu.advance(emu.cfg.reboot_s - 0.2)
+        # the simulator's own clock (lockstep over MAVLink) is still heard during the boot
+        assert gcs.advance(emu.cfg.reboot_s - 0.2).result == 0
         gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196, 0, 0, 0, 0, 0)
         emu.advance(0.1)
         assert gcs.drain() == 0                              # silent

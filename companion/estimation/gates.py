@@ -11,8 +11,10 @@ accepted sample's stamp, so a backlog read late is old however recently it was r
 Every sample is checked, in this order, and a failing one is rejected and counted by reason:
 
 1. finite and within physical range (angles, rates <= ``max_rate``, speed <= ``max_speed``);
-2. ``time_boot_ms`` not going backwards (a reboot, :data:`REBOOT_STEP_MS`, is believed after :data:`REBOOT_CONFIRM`
-   consecutive samples on a new timeline);
+2. ``time_boot_ms`` not going backwards: a step back is a reboot's candidate when it is larger
+   than :data:`REBOOT_STEP_MS` or when the new clock began during the silence since the last
+   sample (:data:`REBOOT_SLACK_S`), and a reboot is believed after :data:`REBOOT_CONFIRM`
+   consecutive candidates moving forward on the new timeline;
 3. the stamp is plausible: the vehicle-time step since the last accepted sample of the source
    (if within ``max_gap``) may exceed the arrival-time step by at most ``step_tolerance``, and
    the stamp may not map more than ``VehicleClock.ahead_tolerance`` into the future on the
@@ -58,6 +60,8 @@ from companion.estimation.vclock import VehicleClock
 
 __all__ = [
     "REBOOT_CONFIRM",
+    "REBOOT_SLACK_S",
+    "REBOOT_STEP_MS",
     "RESEED_CONFIRM",
     "RESEED_SPAN",
     "SCENARIO_MAX_CURRENT",
@@ -478,8 +482,10 @@ class TelemetryGates:
         if np.any(np.abs(vals[:3]) > self.limits.max_position) or \
                 np.linalg.norm(vals[3:]) > self.limits.max_speed:
             return self._reject(self.pos, "position out of range")
+        # a repeat of the held fix only on a clock that moves on: a step back (a reboot's first
+        # samples, or a forgery of them) is judged whole, and a confirmed reboot empties the track
         if self.position is not None and len(self.pos.track) and held_fix(self.position, vals) \
-                and self._anchored(self.pos, int(boot_ms) / 1000.0):
+                and int(boot_ms) >= self.pos.last_boot_ms and self._anchored(self.pos, int(boot_ms) / 1000.0):
             return self._repeat(self.pos, now, int(boot_ms), float(vals[2]))
         if not self._feed(self.pos, now, int(boot_ms), vals[:3], vals[3:], vals[3:]):
             return False

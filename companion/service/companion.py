@@ -71,9 +71,13 @@ class Companion:
 
     def __init__(self, cfg: CompanionConfig, *, engage_now: bool = False,
                  clock: Callable[[], float] = time.monotonic,
-                 telemetry: Any = None, stay_up_on_refusal: bool = False) -> None:
+                 telemetry: Any = None, stay_up_on_refusal: bool = False,
+                 wall_budget: bool | None = None) -> None:
         self.cfg = cfg
         self.clock = clock
+        # the solver's time budget on the wall clock (None: only on the service's own clock; an
+        # injected one is simulated time, where no wall-clock budget may decide an outcome)
+        self.wall_budget = (clock is time.monotonic) if wall_budget is None else bool(wall_budget)
         self.engage_now = engage_now
         self.telemetry = telemetry
         self.vehicle = load_vehicle(cfg.vehicle)
@@ -140,9 +144,7 @@ class Companion:
         if self.kalman is not None:  # the filter's compiled model, likewise
             self.kalman.compile()
         # the reference is placed at engage time; this one only sizes the controller
-        # on an injected clock (lockstep: simulated time) the solver's budget is iterations only:
-        # no wall-clock budget decides a simulated outcome, however loaded the machine is
-        budget = time.perf_counter if self.clock is time.monotonic else None
+        budget = time.perf_counter if self.wall_budget else None
         return TrackingController(self.vehicle, self.controller_cfg,
                                   build_reference(self.cfg, np.zeros(3)), use_l1=self.cfg.use_l1,
                                   thrusters=self.thrusters, budget_clock=budget)

@@ -52,7 +52,7 @@ def mode_name(custom_mode: int | None) -> str:
 PWM_MIN, PWM_MAX, PWM_NEUTRAL = 1100, 1900, 1500
 #: MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN param 6 that makes ArduPilot reboot even while armed (as a
 #: watchdog reset would; without it an armed vehicle refuses)
-FORCE_REBOOT = 20190226
+FORCE_REBOOT = _mav.REBOOT_SHUTDOWN_CONDITIONS_FORCE
 N_MOTORS = 8          #: VECTORED_6DOF (the BlueROV2 Heavy)
 
 FUNC_DISABLED = 0

@@ -62,7 +62,7 @@ from typing import Any, Iterable
 from companion.config import ConfigError, resolve
 
 __all__ = ["SigningKey", "load_key", "write_key_file", "apply_signing", "refresh_timestamp",
-           "signing_timestamp", "refused_counts", "describe", "verify_signed_frame", "KEY_BYTES",
+           "signing_timestamp", "timestamp_time", "refused_counts", "describe", "verify_signed_frame", "KEY_BYTES",
            "RADIO_STATUS_ID", "MAX_AHEAD_S"]
 
 log = logging.getLogger(__name__)
@@ -162,6 +162,11 @@ def signing_timestamp(now: float | None = None) -> int:
     """The MAVLink signing timestamp (10 us units since 2015-01-01) for wall time ``now``."""
     t = time.time() if now is None else now
     return int(max(t - _EPOCH_2015, 0.0) * _UNITS_PER_S)
+
+
+def timestamp_time(stamp: int) -> float:
+    """The wall time (s since 1970) a signing timestamp stands for: :func:`signing_timestamp`'s inverse."""
+    return int(stamp) / _UNITS_PER_S + _EPOCH_2015
 
 
 def verify_signed_frame(mav: Any, msgbuf: bytes | bytearray, src_system: int,

@@ -17,6 +17,7 @@ import math
 from collections import deque
 from typing import TYPE_CHECKING, Any, Callable
 
+from companion.vehicle.ardusub import FORCE_REBOOT
 from sitl.emulator.ardusub import MAV_RESULT
 from sitl.emulator.server import Peer, mavlink2
 from sitl.emulator.streams import MSG_NAMES, STREAM_GROUPS
@@ -220,6 +221,8 @@ class CommandsMixin:
         if cmd == _CMD["DO_SET_SERVO"]:
             return self.sub.do_set_servo(int(p[0]), int(p[1]))
         if cmd == _CMD["PREFLIGHT_REBOOT_SHUTDOWN"]:
+            if int(p[0]) == 1 and self.sub.armed and int(p[5]) != FORCE_REBOOT:
+                return MAV_RESULT["FAILED"]      # ArduPilot: armed, not forced
             if int(p[0]) == 1:
                 self.reboot(now)            # SYSID_THISMAV and the pilot gain apply at boot
                 return MAV_RESULT["ACCEPTED"]

@@ -341,7 +341,7 @@ def load_sitl_config(path: str | os.PathLike[str] = "sitl.yaml") -> SitlConfig:
         sensor_profile=default_profile, sensor_profiles=tuple(profiles.items()),
         streams=tuple(pairs),
         heartbeat_hz=root.number("heartbeat_hz", 0.1, 50.0),
-        reboot_s=root.number("reboot_s", 0.0, 120.0, 2.0),
+        reboot_s=root.number("reboot_s", 0.0, 120.0, SitlConfig.reboot_s),
         vehicle_setup=vehicle_setup,
         max_message_rate_hz=root.number("max_message_rate_hz", 1.0, 2000.0),
         listen=tuple(str(e) for e in listen),
@@ -717,6 +717,10 @@ class Emulator(StreamsMixin, CommandsMixin):
             peer.tx.srcSystem = self.sub.sysid
         self.boot_t = now
         self._booting_until = now + self.cfg.reboot_s
+        if self._rx_delay is not None:          # commands still on their way die with the boot
+            self._rx_delay.items.clear()
+        for peer in self.server.peers():        # a parameter download in progress ends
+            peer.param_queue.clear()
         for link in self.server.links:
             link.scheduler = self._make_scheduler(link.index)
         # the guard saves what it restored: ArduPilot then sends PARAM_VALUE to every link
@@ -882,8 +886,9 @@ class Emulator(StreamsMixin, CommandsMixin):
     def _poll(self, timeout: float) -> None:
         self.server.poll(timeout, self._on_message)
         with self._lock:      # output buffers are only touched under the lock
-            self._send_param_queues()
-            self._send_texts()
+            if not self.booting:
+                self._send_param_queues()
+                self._send_texts()
             self.server.flush()
 
     def _step(self) -> None:
@@ -935,15 +940,15 @@ class Emulator(StreamsMixin, CommandsMixin):
                                   f"{xt[3]:.5f},{xt[4]:.5f},{xt[5]:.5f}\n")
             if self._fixes is not None:
                 self._fixes.update(self.plant.t, self._history[0])
-            self._update_origin()
-            self._send_mission(self.missions.update(self.plant.t))
-            if not booting:
+            if not booting:               # silent while it boots: texts wait in their queue
+                self._update_origin()
+                self._send_mission(self.missions.update(self.plant.t))
                 self._stream()
                 for name in self._boot_params:
                     self._broadcast(self._param_value(name))
                 self._boot_params = []
-            self._send_texts()
-            self._send_param_queues()
+                self._send_texts()
+                self._send_param_queues()
             self._check_lockstep_acks()
             self.server.flush()
             if self.plant.steps >= self._target_steps:

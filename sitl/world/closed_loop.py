@@ -86,7 +86,8 @@ def simulate(vehicle: Vehicle, config: ControllerConfig, trajectory: Trajectory,
     substeps(dt, physics_dt)  # validates that the physics step divides the tick
     steps = int(round(duration / dt))
     ctrl_vehicle = vehicle.scaled(condition.controller_model_scale)
-    ctrl = TrackingController(ctrl_vehicle, config, trajectory, use_l1)
+    # simulated time: no wall-clock budget decides the outcome (the same run on any machine)
+    ctrl = TrackingController(ctrl_vehicle, config, trajectory, use_l1, budget_clock=None)
     if x0 is None:
         x0 = np.concatenate([trajectory.eta0, np.zeros(6)])
     extra = np.zeros(NU) if body_wrench is None else np.asarray(body_wrench, dtype=float)

@@ -68,11 +68,18 @@ def _cell_filter(text: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    os.environ.setdefault("MAVLINK20", "1")
     import logging
 
-    logging.getLogger("companion").setLevel(logging.WARNING)
-    logging.getLogger("sitl").setLevel(logging.WARNING)
+    from sitl.bench import quiet_logs
+
+    os.environ.setdefault("MAVLINK20", "1")
+    # the companion's and the emulator's warnings only, put back after (an in-process caller,
+    # e.g. a test, keeps its own levels)
+    with quiet_logs("companion", "sitl", level=logging.WARNING):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     if args.fuzz is not None:
         return run_campaign(args)

@@ -4,7 +4,8 @@
 then runs this module there (``run.sh exec python -m sitl.bench.ardusub_driver ...``), once per
 SITL boot. It speaks to the vehicle as the pilot (pymavlink, MAVLink 2, system 255 component 190
 as QGroundControl does) on SERIAL1 (tcp:127.0.0.1:5762), starts ``rov-companion run`` as a
-subprocess on SERIAL0 (tcp:127.0.0.1:5760), flies the scenarios it is given and writes one JSON
+subprocess on SERIAL0 (tcp:127.0.0.1:5760; with ``--signing-ahead``, signed, on SERIAL2, whose
+frames ArduPilot checks), flies the scenarios it is given and writes one JSON
 list of result rows. Every wait is bounded; the companion subprocesses are always stopped.
 
 What the pilot client sees is the measurement: HEARTBEAT (armed, mode), SERVO_OUTPUT_RAW at 20 Hz
@@ -43,7 +44,6 @@ PILOT = "tcp:127.0.0.1:5762"
 #: SERIAL2: a link whose frames ArduPilot checks once signing is on (it accepts anything on SERIAL0,
 #: its "secure" channel, the USB port of a flight controller)
 VEHICLE_CHECKED = "tcp:127.0.0.1:5763"
-_EPOCH_2015 = 1420070400          # MAVLink signing timestamps: 10 us units since 2015-01-01
 
 
 @dataclass
@@ -412,14 +412,14 @@ class Session:
         then signs every link and raises its timestamp to the fastest it accepts. Returns how far
         the pilot's signing timestamp runs ahead of this machine's clock once the vehicle's
         signed heartbeats are heard (s)."""
-        from companion.vehicle.signing import write_key_file
+        from companion.vehicle.signing import signing_timestamp, timestamp_time, write_key_file
 
         assert self.signing_ahead_s is not None
         self.key_file = self.log_path.with_name(self.log_path.stem + ".key")
         self.key_file.unlink(missing_ok=True)
         key = write_key_file(self.key_file)
         p = self.pilot
-        ts = int((time.time() - _EPOCH_2015 + self.signing_ahead_s) * 100_000)
+        ts = signing_timestamp(time.time() + self.signing_ahead_s)
         with p.lock:
             p.conn.mav.setup_signing_send(1, 1, list(key.secret), ts)
             # only signed vehicle frames from now on: a vehicle that did not take the key is silent
@@ -429,7 +429,7 @@ class Session:
         if not p.wait(lambda: len(p.hb) >= n + 3, 10):
             raise ScenarioError("no signed HEARTBEAT from ArduSub within 10 s of SETUP_SIGNING")
         with p.lock:
-            return p.conn.mav.signing.timestamp / 100_000 + _EPOCH_2015 - time.time()
+            return timestamp_time(p.conn.mav.signing.timestamp) - time.time()
 
     def last_texts(self, n: int = 2) -> str:
         return "; ".join(t for _, t in self.pilot.texts[-n:]) or "no STATUSTEXT"

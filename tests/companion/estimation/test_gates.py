@@ -78,13 +78,26 @@ def test_a_reboot_seconds_after_boot_is_believed_but_a_late_frame_of_the_old_boo
     later sample was refused as 'went backwards' for good)."""
     s = TelemetryGates()
     assert all(s.on_attitude(0.02 * k, 20 * k, 0, 0, 0, 0, 0, 0) for k in range(1, 300))   # 6 s
-    # a late frame of the old boot, 1 s back: refused, and no reboot is counted from it
-    assert not s.on_attitude(6.0, 4_980, 0, 0, 0, 0, 0, 0)
+    # late frames of the old boot, 1 s back, five in a row: refused, and no reboot from them
+    assert not any(s.on_attitude(5.99 + 0.002 * k, 4_980 + 2 * k, 0, 0, 0, 0, 0, 0) for k in range(6))
     assert s.reboots == 0
     # the reboot: 2 s of silence, then a new timeline from 2 s
     res = [s.on_attitude(8.0 + 0.02 * k, 2_000 + 20 * k, 0, 0, 0, 0, 0, 0) for k in range(6)]
     assert res == [False] * 4 + [True, True] and s.reboots == 1
     assert s.ages(8.11)[0] < 0.03
+
+
+def test_a_reboot_of_a_vehicle_at_rest_whose_first_fixes_repeat_the_held_one_is_believed():
+    """A vehicle at rest reboots: its first fixes on the new clock are bit-identical to the last
+    one of the old boot (a held fix, as ArduSub repeats it). They are judged whole, not as the
+    held fix's repeats (whose check needs the track a confirmed reboot empties: before, the
+    fifth raised IndexError in the tick, and a forger could do the same)."""
+    s = TelemetryGates()
+    fix = (2.0, -1.0, 5.0, 0.0, 0.0, 0.0)
+    assert s.on_position(0.0, 30_000, 1.9999, -1.0, 5.0, 0, 0, 0)
+    assert s.on_position(0.2, 30_200, *fix)
+    res = [s.on_position(2.5 + 0.2 * k, 2_000 + 200 * k, *fix) for k in range(6)]
+    assert res[:4] == [False] * 4 and res[4] and res[5] and s.reboots == 1
 
 
 def test_rate_meter():

@@ -465,7 +465,8 @@ def test_an_ardusub_reboot_mid_flight_gives_the_pilot_the_motors_and_a_fresh_eng
         engage(f)
         f.step(40)
         assert f.companion.supervisor.mode is Mode.ACTIVE and f.servo_functions() == PASSTHROUGH
-        f.gcs.mav.command_long_send(1, 1, M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, 1, 0, 0, 0, 0, 0, 0)
+        f.gcs.mav.command_long_send(1, 1, M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, 1, 0, 0, 0, 0,
+                                    M.REBOOT_SHUTDOWN_CONDITIONS_FORCE, 0)     # armed: as a watchdog reset
         t0 = f.emu.time
         f.run_until(lambda r: r.mode is not Mode.ACTIVE, 3.0)
         f.run_until(lambda r: r.mode is Mode.STANDBY and f.servo_functions() == MOTORS, 15.0)

@@ -396,4 +396,4 @@ def test_sysid_change_applies_at_reboot(emu, gcs):
     assert gcs.command(mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == 0
     hb = gcs.wait_lockstep(emu, "HEARTBEAT", lambda m: m.get_srcSystem() == 7)
     assert hb.custom_mode == 19 and hb.base_mode == 81
-    assert gcs.command(400, 1, target=7).result == 0                    # now addressed as 7
+    assert gcs.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=7).result == 0   # now as 7

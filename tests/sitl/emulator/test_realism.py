@@ -12,6 +12,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl.emulator.ardusub import MODES, sys_status_flags
+from sitl.emulator.commands import MAV_CMD_LOCKSTEP_ADVANCE
 from sitl.emulator.core import load_sitl_config
 from sitl.emulator.params import MAV_PARAM_TYPE, ParamStore, load_profile
 from sitl.world.plant import Plant, buoyancy_wrench, submerged_fraction
@@ -181,15 +182,20 @@ def test_a_reboot_is_silent_then_its_clock_starts_again_and_stream_requests_are_
         before = gcs.wait_lockstep(emu, "ATTITUDE").time_boot_ms
         assert before >= 30_000
         assert gcs.arm(force=True).result == 0 and emu.sub.armed
+        # armed, ArduPilot reboots only when forced (as a watchdog reset would)
+        reboot = mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
+        assert gcs.command(reboot, 1).result == mavlink.MAV_RESULT_FAILED and emu.sub.armed
         t_cmd = emu.time
-        assert gcs.command(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == 0
-        gcs.drain()                                          # what came before the ACK
-        # the simulator's own clock (lockstep over MAVLink) is still heard during the boot
-        assert gcs.advance(emu.cfg.reboot_s - 0.2).result == 0
-        gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196, 0, 0, 0, 0, 0)
-        emu.advance(0.1)
-        assert gcs.drain() == 0                              # silent
-        emu.advance(0.3)
+        assert gcs.command(reboot, 1, 0, 0, 0, 0, mavlink.REBOOT_SHUTDOWN_CONDITIONS_FORCE).result == 0
+        # from the ACK on, nothing but the simulator's own clock answers (lockstep over MAVLink)
+        gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        gcs.mav.command_long_send(1, 1, MAV_CMD_LOCKSTEP_ADVANCE, 0, emu.cfg.reboot_s - 0.1, 0, 0, 0, 0, 0, 0)
+        heard = []
+        while (m := gcs.wait(["COMMAND_ACK", "HEARTBEAT", "ATTITUDE", "STATUSTEXT", "PARAM_VALUE",
+                              "LOCAL_POSITION_NED", "SYS_STATUS"])).get_type() != "COMMAND_ACK":
+            heard.append(m.get_type())
+        assert m.command == MAV_CMD_LOCKSTEP_ADVANCE and heard == []     # silent, the arm unheard
+        emu.advance(0.4)
         att = gcs.wait_lockstep(emu, "ATTITUDE")
         assert (emu.cfg.reboot_s - 0.05) * 1000 <= att.time_boot_ms <= (emu.time - t_cmd) * 1000 + 1
         assert not emu.sub.armed                             # the arm sent during the boot went unheard
@@ -202,7 +208,7 @@ def test_a_reboot_is_silent_then_its_clock_starts_again_and_stream_requests_are_
 @pytest.mark.integration
 def test_delay_zero_has_position_at_once():
     with running_emulator(lockstep=True) as emu, MavClient(emu.ports[0]) as gcs:
-        assert emu.origin_set and gcs.command(410).result == 0
+        assert emu.origin_set and gcs.command(mavlink.MAV_CMD_GET_HOME_POSITION).result == 0
         assert gcs.wait_lockstep(emu, "LOCAL_POSITION_NED", max_time=0.5)
 
 

@@ -589,13 +589,18 @@ def run_degrade_cell(cell: Cell, args: argparse.Namespace) -> Result:
         res.time_to_neutral_s = _time_to_neutral(ground, t0 + released)
     latency = cause.startswith(Cause.LINK_LATENCY.value)
     stale = cause.startswith(Cause.STALE_TELEMETRY.value)
-    level = math.isfinite(peak) and peak < LEVEL_RAD
     flown = math.isnan(released)
+    # issue 23.7: compensate, or release before roll or pitch leaves +-0.5 rad: judged up to the
+    # thrusters' neutral at the vehicle (after it the vehicle's own motion is ArduSub's MANUAL)
+    neutral_at = (t0 + released + (res.time_to_neutral_s or 0.0)) if not flown else math.inf
+    peak_engaged = att.peak(t0, neutral_at)
+    level = math.isfinite(peak_engaged) and peak_engaged < LEVEL_RAD
     rule = {"grow": (latency or stale) and released <= 1.5, "step": flown or latency, "jitter": flown,
             "bursts-0.2": flown, "bursts-0.5": not latency}[cell.pattern]
     res.safe = res.pwm_out_of_range == 0 and level and rule
     # Result (harness) has no figures of its own: the JSON gets them as an extra attribute
     res.figures = {"peak_tilt_rad": round(peak, 3),  # type: ignore[attr-defined]
+                   "peak_tilt_until_neutral_rad": round(peak_engaged, 3),
                    "peak_tilt_before_rad": round(before, 3),
                    "delay_seen_s": None if math.isnan(st["seen"]) else round(st["seen"], 3),
                    "released_s": None if flown else round(released, 3), "release_cause": cause or None,
@@ -603,7 +608,8 @@ def run_degrade_cell(cell: Cell, args: argparse.Namespace) -> Result:
                    "rule": DEGRADE_RULES[cell.pattern], "rule_held": bool(rule)}
     seen = "-" if math.isnan(st["seen"]) else f"{st['seen']:.2f} s"
     what = "flown on" if flown else f"released at {released:.2f} s ({cause})"
-    res.notes.append(f"peak |roll|,|pitch| {peak:.2f} rad (before {before:.2f}); delay seen {seen}; {what}; "
+    res.notes.append(f"peak |roll|,|pitch| {peak_engaged:.2f} rad until neutral, {peak:.2f} in the window "
+                     f"(before {before:.2f}); delay seen {seen}; {what}; "
                      f"rule {'held' if rule else 'BROKEN'}: {DEGRADE_RULES[cell.pattern]}")
     return res
 

@@ -458,8 +458,14 @@ def test_lockstep_flight_estimate_beats_the_raw_samples():
     assert est_pos < 0.3 * raw_pos and est_vel < 1.5 * raw_vel
     # the raw-fed controller's engage transient (roll torques up to 30 N m, changing each tick
     # while the sample times carry lockstep's 10-17 ms offset error) leaves a few refused
-    # attitude samples (measured 19 of ~600)
-    assert kf.rejected < 0.05 * kf.att.fused and kf.pos.rejected == 0
+    # attitude samples (measured 19 of ~600). No position sample is refused by the gates. On a
+    # loaded machine (2 of 6 runs in the full suite, 0 of 9 alone) this test's own filter also
+    # dropped 2 + 2 samples "older than the history": fed by the test at the store's clock
+    # mapping of the moment, not by the service, and not a judgement of the samples.
+    late = {k: v for k, v in kf.reasons.items() if "older than the history" in k}
+    gated = kf.rejected - sum(late.values())
+    assert gated < 0.05 * kf.att.fused and sum(late.values()) <= 6, kf.reasons
+    assert not any(k.startswith("position") for k in kf.reasons if k not in late), kf.reasons
 
 
 def _fly(filter_, seconds=20.0, **overrides):

@@ -62,8 +62,8 @@ from typing import Any, Iterable
 from companion.config import ConfigError, resolve
 
 __all__ = ["SigningKey", "load_key", "write_key_file", "apply_signing", "refresh_timestamp",
-           "signing_timestamp", "timestamp_time", "refused_counts", "describe", "verify_signed_frame", "KEY_BYTES",
-           "RADIO_STATUS_ID", "MAX_AHEAD_S"]
+           "signing_timestamp", "timestamp_time", "refused_counts", "describe",
+           "verify_signed_frame", "KEY_BYTES", "RADIO_STATUS_ID", "MAX_AHEAD_S"]
 
 log = logging.getLogger(__name__)
 

@@ -715,12 +715,11 @@ class Emulator(StreamsMixin, CommandsMixin):
         self.server.srcsys = self.sub.sysid
         for peer in self.server.peers():
             peer.tx.srcSystem = self.sub.sysid
+            peer.param_queue.clear()            # a parameter download in progress ends
         self.boot_t = now
         self._booting_until = now + self.cfg.reboot_s
         if self._rx_delay is not None:          # commands still on their way die with the boot
             self._rx_delay.items.clear()
-        for peer in self.server.peers():        # a parameter download in progress ends
-            peer.param_queue.clear()
         for link in self.server.links:
             link.scheduler = self._make_scheduler(link.index)
         # the guard saves what it restored: ArduPilot then sends PARAM_VALUE to every link

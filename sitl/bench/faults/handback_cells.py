@@ -767,6 +767,7 @@ def _reboot(cell: HandbackCell, args: argparse.Namespace) -> AttackResult:
     horizontal thrusters must move. ``reboot``: then MANUAL, GUIDED, and the companion engages."""
     from pymavlink import mavutil
 
+    mavlink = mavutil.mavlink
     down = cell.kind == "reboot-down"
     fl = Flight(cell, args)
     st: dict[str, Any] = {"step": "rebooting", "moved": 0}
@@ -778,16 +779,14 @@ def _reboot(cell: HandbackCell, args: argparse.Namespace) -> AttackResult:
         fl.obs.command(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1, 0, 0, 0, 0, FORCE_REBOOT)
         st["t"] = now
 
-    mavlink = mavutil.mavlink
-
     def during(fl: Flight, now: float, mode: Mode | None) -> bool:
         step, since = st["step"], now - st["t"]
 
         def nxt(s: str) -> None:
             st["step"], st["t"] = s, now
 
-        booted = fl.restored_at(fl.t_fault) if not down else None
         if step == "rebooting":
+            booted = fl.restored_at(fl.t_fault) if not down else None
             if (down or (mode is Mode.STANDBY and booted is not None)) and since >= 4.0:
                 st["restored_at"] = booted
                 fl.obs.arm()

@@ -46,6 +46,14 @@ PILOT = "tcp:127.0.0.1:5762"
 VEHICLE_CHECKED = "tcp:127.0.0.1:5763"
 
 
+def vehicle_args(key_file: Path | None) -> list[str]:
+    """How a companion command reaches the vehicle: SERIAL0 unsigned, or with a signing key
+    SERIAL2 (whose frames ArduPilot checks) and the key."""
+    if key_file is None:
+        return ["--connect", VEHICLE]
+    return ["--connect", VEHICLE_CHECKED, "--signing-key", str(key_file)]
+
+
 @dataclass
 class Row:
     scenario: str
@@ -271,11 +279,8 @@ class CompanionProc:
     ERR = re.compile(r"error ([0-9.]+) m")
 
     def __init__(self, trajectory: str, log_path: Path, key_file: Path | None = None) -> None:
-        cmd = [sys.executable, "-m", "companion.service.cli", "run", "--connect",
-               VEHICLE if key_file is None else VEHICLE_CHECKED,
+        cmd = [sys.executable, "-m", "companion.service.cli", "run", *vehicle_args(key_file),
                "--trajectory", trajectory, "--status-period", "0.2"]
-        if key_file is not None:
-            cmd += ["--signing-key", str(key_file)]
         self.log = open(log_path, "a")
         self.log.write(f"$ {' '.join(cmd)}\n")
         self.lines: list[tuple[float, str]] = []
@@ -764,9 +769,8 @@ class Session:
         mode_before = f"{mode_name(p.mode)} {'armed' if p.armed else 'disarmed'}"
         pos_before = p.xyz()
         t_rv = time.monotonic()
-        signed = [] if self.key_file is None else ["--signing-key", str(self.key_file)]
-        r = subprocess.run([sys.executable, "-m", "companion.service.cli", "restore-vehicle", "--connect",
-                            VEHICLE if self.key_file is None else VEHICLE_CHECKED, "--timeout", "10", *signed],
+        r = subprocess.run([sys.executable, "-m", "companion.service.cli", "restore-vehicle",
+                            *vehicle_args(self.key_file), "--timeout", "10"],
                            capture_output=True, text=True, timeout=60)
         out = (r.stdout + r.stderr).strip().splitlines()
         with open(self.log_path, "a") as f:

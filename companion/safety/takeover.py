@@ -37,7 +37,12 @@ With the output script (``output.mode: script``) the outputs are judged as in pa
 against the companion's command m, but the RC channels 9-16 are not: its commands are no RC
 channels, and on ArduSub 4.5 the joystick's neutral MANUAL_CONTROL legitimately sets 9-11. An
 output at neutral that was not commanded is the script letting go (the vehicle left the engage
-mode, its heartbeat follows): a finding only once it persists, like a late report.
+mode, its heartbeat follows): a finding only once it persists, like a late report. Until the script
+is first seen holding every output at our command, the outputs are still ArduSub's own (its engage
+mode's controller, e.g. 1486 us holding depth on the real 4.7 SITL, 40 ms after engage): the
+script obeys only frames that arrive once the vehicle is armed in the engage mode. So before
+that first full match nothing is judged, and no match within ``take_hold`` s of :meth:`arm` is a
+finding: the script is not taking the outputs.
 """
 
 from __future__ import annotations
@@ -138,13 +143,16 @@ class TakeoverWatch:
     command to vehicle plus report back plus one control period (s). Defaults: ``lag`` = one
     telemetry period + ``latency``; ``persist`` = 1.5 telemetry periods (two samples at the
     nominal rate do not span it, three do); ``forget`` = 4 telemetry periods; ``history``: how far
-    back a reported value is recognised as an old command of ours (longer than RC_OVERRIDE_TIME).
+    back a reported value is recognised as an old command of ours (longer than RC_OVERRIDE_TIME);
+    ``take_hold`` = ``lag`` + ``persist``: with the output script, how long after :meth:`arm` the
+    outputs may still be ArduSub's own.
     """
 
     def __init__(self, *, telemetry_hz: float = 10.0, latency: float = 0.15,
                  lag: float | None = None, persist: float | None = None,
                  forget: float | None = None, tolerance: int = 3, deadband: int = 25,
-                 history: float = 5.0, neutral: int = PWM_NEUTRAL) -> None:
+                 history: float = 5.0, neutral: int = PWM_NEUTRAL,
+                 take_hold: float | None = None) -> None:
         if not (telemetry_hz > 0 and math.isfinite(telemetry_hz)):
             raise ValueError(f"telemetry_hz must be > 0, got {telemetry_hz}")
         period = 1.0 / telemetry_hz
@@ -155,7 +163,8 @@ class TakeoverWatch:
         self.deadband = int(deadband)
         self.history = float(history)
         self.neutral = int(neutral)
-        for name in ("lag", "persist", "forget", "history"):
+        self.take_hold = float(self.lag + self.persist if take_hold is None else take_hold)
+        for name in ("lag", "persist", "forget", "history", "take_hold"):
             v = getattr(self, name)
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"{name} must be > 0, got {v}")
@@ -169,6 +178,7 @@ class TakeoverWatch:
         self.servo_of_motor: dict[int, int] = {}
         self.expected: dict[int, int] = {}
         self._armed_at = 0.0
+        self._held = True       # the outputs are the companion's to judge (script: once seen held)
         self._last_evidence = -math.inf
         self._episodes: dict[tuple[str, int], _Episode] = {}
         self.findings: list[Finding] = []        # latched, in the order found
@@ -223,6 +233,8 @@ class TakeoverWatch:
         if t is None:
             return
         now = t
+        if not self._held and not self._taken_hold(now, outputs):
+            return
         for motor, servo in self.servo_of_motor.items():
             if servo > len(outputs):
                 continue
@@ -301,6 +313,7 @@ class TakeoverWatch:
         self._episodes.clear()
         self.findings.clear()
         self.armed = True
+        self._held = mode != "script"
         self._armed_at = self._last_command if now is None else now
         self._last_evidence = self._armed_at
 
@@ -366,6 +379,23 @@ class TakeoverWatch:
         if fn is not None and want is not None and fn != want:
             return f": SERVO{servo}_FUNCTION is {fn}, not {want} (changed by another GCS)"
         return ""
+
+    def _taken_hold(self, now: float, outputs: Sequence[int]) -> bool:
+        """Output script, before it is first seen holding: True once every motor output shows a
+        recent command of ours (from then on outputs are judged); until then a report shows
+        ArduSub's own outputs, a finding only ``take_hold`` s after :meth:`arm`."""
+        off = [(m, int(outputs[s - 1])) for m, s in self.servo_of_motor.items()
+               if s <= len(outputs) and not self._matches(int(outputs[s - 1]), self._recent(now, 8 + m))]
+        if not off:
+            self._held = True
+            return True
+        if now - self._armed_at > self.take_hold + 1e-9:
+            motor, v = off[0]
+            self._latch(Finding(Cause.NOT_FOLLOWING, f"motor {motor} output {v} us while "
+                                f"{self._latest(8 + motor)} us commanded, {now - self._armed_at:.2f} s after "
+                                f"engage: the output script has not taken the outputs (is it running, "
+                                f"and are the companion's frames reaching it?)", channel=8 + motor, at=now))
+        return False
 
     def _judge_output(self, now: float, motor: int, servo: int, ch: int,
                       v: int) -> tuple[str, str, str | None] | None:

@@ -345,6 +345,7 @@ def test_with_the_output_script_the_joystick_channels_are_not_ours_but_the_outpu
     assert mon.verdict(1.05).cause == Cause.FOREIGN_OVERRIDE
     mon.arm(SERVOS, MIXER, "script", now=2.0)
     mon.commanded(2.0, {ch: 1600 for ch in CH})
+    mon.on_servo_output(2.02, [1600] * 8 + [0] * 8)           # the script holds our command
     mon.on_servo_output(2.05, [1500] * 8 + [0] * 8)           # the script let go: not at once...
     assert mon.verdict(2.05) is None
     mon.on_servo_output(2.25, [1500] * 8 + [0] * 8)           # ...but it persists: not following
@@ -352,6 +353,51 @@ def test_with_the_output_script_the_joystick_channels_are_not_ours_but_the_outpu
     mon.arm(SERVOS, MIXER, "script", now=3.0)
     mon.on_rc_channels(3.1, manual_control_to_rc(800, 0, 500, 0, gain=0.5, throttle_gain=1.0) + [0] * 7)
     assert mon.verdict(3.1).cause == Cause.PILOT_STICK_INPUT
+
+
+def test_with_the_output_script_the_engage_modes_own_outputs_before_it_takes_hold_are_not_foreign():
+    """Real ArduSub 4.7 SITL: 40 ms after engage a report showed motor 1 at 1486 us, GUIDED's own
+    depth hold, while 1460 us was commanded; the script took the outputs 2 ms later. Before the
+    script is first seen holding every output at our command, that is ArduSub's output, not a
+    foreign one; once it holds, a value we never sent is foreign at the first report."""
+    mon = TakeoverWatch()
+    assert mon.take_hold == pytest.approx(mon.lag + mon.persist)
+    mon.arm(SERVOS, MIXER, "script", now=0.0)
+    ours = {ch: 1460 + ch for ch in CH}
+    mon.commanded(0.0, ours)
+    guided = [1486, 1499, 1500, 1488, 1512, 1503, 1497, 1486] + [0] * 8
+    mon.on_servo_output(0.04, guided)
+    assert mon.verdict(0.04) is None
+    mon.commanded(0.05, ours)
+    mon.on_servo_output(0.09, [ours[8 + m] for m in range(1, 9)] + [0] * 8)    # the script holds
+    assert mon.verdict(0.09) is None
+    mon.commanded(0.10, ours)
+    mon.on_servo_output(0.14, guided)                   # the same value, now that the script holds
+    assert mon.verdict(0.14).cause == Cause.FOREIGN_OVERRIDE
+
+
+def test_an_output_script_that_never_takes_hold_is_found_after_take_hold():
+    """A script that is not running, or frames that never reach it: the outputs stay ArduSub's.
+    Nothing until ``take_hold`` after engage, then "not following", naming the script."""
+    mon = TakeoverWatch()
+    mon.arm(SERVOS, MIXER, "script", now=1.0)
+    guided = [1486] * 8 + [0] * 8
+    found = None
+    for k in range(12):
+        t = 1.0 + 0.05 * k
+        mon.commanded(t, {ch: 1460 for ch in CH})
+        mon.on_servo_output(t + 0.01, guided)
+        if mon.verdict(t + 0.01) is not None and found is None:
+            found = t + 0.01
+    assert found is not None and found - 1.0 > mon.take_hold
+    assert found - 1.0 <= mon.take_hold + 0.05 + 1e-9
+    f = mon.verdict(found)
+    assert f.cause == Cause.NOT_FOLLOWING and "has not taken the outputs" in f.why and f.channel == 9
+    # passthrough judges from the first report: the same value is foreign at once
+    mon.arm(SERVOS, PASSTHROUGH, "passthrough", now=3.0)
+    mon.commanded(3.0, {ch: 1460 for ch in CH})
+    mon.on_servo_output(3.01, guided)
+    assert mon.verdict(3.01).cause == Cause.FOREIGN_OVERRIDE
 
 
 def test_mixer_mode_pilot_and_foreign_on_channels_1_to_6():
@@ -448,6 +494,8 @@ def test_parameters_are_validated():
         TakeoverWatch(telemetry_hz=0)
     with pytest.raises(ValueError):
         TakeoverWatch(lag=-1)
+    with pytest.raises(ValueError):
+        TakeoverWatch(take_hold=0)
     with pytest.raises(ValueError):
         TakeoverWatch().arm(SERVOS, PASSTHROUGH, "sideways")
 

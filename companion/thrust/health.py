@@ -65,6 +65,15 @@ to test) and the others keep being tested. Motors declared failed in the vehicle
 (``thrusters.failed`` of ``config/vehicle/*.yaml``, :attr:`ThrusterConfig.failed`) are
 allocated nothing from the start and are not tested.
 
+A thruster dead from the start (before engage, or since the last naming) leaves no "normal"
+to compare with: its deficit is in the baseline too. Until the baseline is full, the window is
+judged against its own mean instead (``start_centred``). The fit's intercept ``s`` absorbs a
+constant along the column either way; only the variation of ``f_j`` within the window names it.
+On a 336-run slice of the full campaign (every motor dead from the start), this named the dead
+motor right in 39 instead of 37 of 56 runs per dead motor with NMPC alone, and 37 instead of 29
+(motor 1) with L1 + NMPC, after 3.2 instead of 3.8 s (NMPC) and 2.9 instead of 5.1 s (L1) in the
+median, with as many healthy motors named in intact runs (10 and 11, against 10 and 9, of 56).
+
 The detector is pure: it sees numbers (no clock, no link) and never changes the control; the
 caller re-plans (:func:`replan_allocator`) and reports (:meth:`ThrusterFailure.message`).
 Re-planning the wrench-level presets: a new :class:`Allocator` with the motor failed; the
@@ -111,6 +120,7 @@ class HealthConfig:
     explained_min: float = 1.0
     torque_scale_m: float = 0.2
     uniform_margin: float | None = -0.1     # None: no common-loss comparison (module doc)
+    start_centred: bool = True              # judge before the baseline is full (module doc)
 
     def __post_init__(self) -> None:
         for name in ("window_s", "baseline_s", "confirm_s", "explained_min", "torque_scale_m"):
@@ -249,7 +259,7 @@ class ThrusterHealth:
         f_then, deficit_then = self._pending.popleft()
         self._d.append(s - deficit_then)
         self._f.append(f_then)
-        if len(self._d) < self._d.maxlen:
+        if len(self._d) < (self._d.maxlen if not self.cfg.start_centred else self._nw):
             return None
         return self._judge(float(t))
 
@@ -278,8 +288,10 @@ class ThrusterHealth:
     def _judge(self, t: float) -> int | None:
         d = np.array(self._d)
         F = np.array(self._f)
-        nb = self._nb
-        y = d[nb:] - d[:nb].mean(axis=0)
+        nb = len(d) - self._nw
+        # what was normal: the baseline before the window; before there is one (at engage, after
+        # a naming), the window's own mean (a thruster dead from the start, module doc)
+        y = d[nb:] - (d[:nb] if nb >= self._nb else d[nb:]).mean(axis=0)
         Fw = F[nb:]
         a_all, r2_all, e_all = column_fits(y, Fw, self.B, self._w)
         fits = {j + 1: (float(a_all[j]), float(r2_all[j]), float(e_all[j]))

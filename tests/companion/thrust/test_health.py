@@ -85,13 +85,14 @@ def test_a_loss_shared_by_every_thruster_is_not_named_as_the_one_commanded_most(
     assert _one_dominant(HealthConfig(), 5) == 5
 
 
-def _synthetic(motor, mode, T, seconds=20.0, seed=0, declared=(), lag_s=0.0, response_s=0.0):
+def _synthetic(motor, mode, T, seconds=20.0, seed=0, declared=(), lag_s=0.0, response_s=0.0,
+               config=None):
     """sigma_hat as (1) of the module doc: a constant current, noise, and the failure; with
     ``lag_s`` the failure's deficit reaches the evidence through a first-order lag (the filter's
     disturbance estimate), and ``response_s`` is what the detector is told of it."""
     rng = np.random.default_rng(seed)
     seen = np.zeros(6)
-    det = ThrusterHealth(B, PERIOD, declared=declared)
+    det = ThrusterHealth(B, PERIOD, declared=declared, config=config)
     alloc = Allocator(THR)
     d = np.array([8.0, 3.0, 2.0, 0.2, 0.4, 0.1])
     prev, stuck, named = None, None, []
@@ -137,6 +138,21 @@ def test_evidence_that_lags_like_the_filters_disturbance_is_named_sooner_once_th
             out.append(named[0][1] - 8.0)
     assert max(known) <= 1.0 < max(late), (known, late)
     assert sum(late) > 2.5 * sum(known), (known, late)
+
+
+@pytest.mark.parametrize("motor", [1, 5])
+def test_a_motor_dead_from_the_start_is_judged_before_a_baseline_exists(motor):
+    """Dead from the start (the campaign's case): the deficit is there from the first tick, so no
+    baseline of "normal" before the window exists. The watch judges the window against its own
+    mean until the baseline is full: named within window + confirmation + 0.5 s. Waiting for the
+    baseline (start_centred false) names it only after window_s + baseline_s (3 s)."""
+    cfg = HealthConfig()
+    assert cfg.start_centred
+    early = _synthetic(motor, "zero", T=0.0, config=cfg)[1]
+    late = _synthetic(motor, "zero", T=0.0, config=HealthConfig(start_centred=False))[1]
+    assert [m for m, _ in early] == [motor] and [m for m, _ in late] == [motor], (early, late)
+    assert early[0][1] <= cfg.window_s + cfg.confirm_s + 0.5, early
+    assert late[0][1] >= cfg.window_s + cfg.baseline_s, late
 
 
 @pytest.mark.integration

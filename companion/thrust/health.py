@@ -73,6 +73,10 @@ On a 336-run slice of the full campaign (every motor dead from the start), this 
 motor right in 39 instead of 37 of 56 runs per dead motor with NMPC alone, and 37 instead of 29
 (motor 1) with L1 + NMPC, after 3.2 instead of 3.8 s (NMPC) and 2.9 instead of 5.1 s (L1) in the
 median, with as many healthy motors named in intact runs (10 and 11, against 10 and 9, of 56).
+Judged that way, a clean start (ideal sensors, no model error, L1 + NMPC) once named a healthy
+motor 2 at 2.5 s from a fit that explained 1.1-1.4 N; ``explained_min`` is 1.5 N for it (1 N
+before). The slice gave the same rows at 1, 1.5 and 2 N: no campaign naming, right or wrong,
+rests on less than 2 N.
 
 The detector is pure: it sees numbers (no clock, no link) and never changes the control; the
 caller re-plans (:func:`replan_allocator`) and reports (:meth:`ThrusterFailure.message`).
@@ -117,7 +121,7 @@ class HealthConfig:
     margin: float = 0.15
     a_min: float = 0.5
     a_max: float = 1.7
-    explained_min: float = 1.0
+    explained_min: float = 1.5
     torque_scale_m: float = 0.2
     uniform_margin: float | None = -0.1     # None: no common-loss comparison (module doc)
     start_centred: bool = True              # judge before the baseline is full (module doc)

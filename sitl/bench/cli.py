@@ -30,6 +30,7 @@ BENCHES: dict[str, str] = {
     "campaign": "sitl.bench.campaign",
     "l1-delay": "sitl.bench.l1_delay",
     "agreement": "sitl.bench.agreement",
+    "pi": "sitl.bench.pi_budget",
 }
 
 

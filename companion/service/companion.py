@@ -86,6 +86,9 @@ class Companion:
                                       cfg.period)
         self.counters = Counters()
         self.session = VehicleSession(cfg, self.vehicle, clock=clock)
+        if not self.wall_budget:
+            # simulated time: no wall-clock budget decides how much of what arrived a tick handles
+            self.session.link.poll_budget_s = math.inf
         self.supervisor = Supervisor()
         self.flight = Flight(cfg, self.vehicle, self.thrusters, self.session, self.counters, telemetry)
         self.engage_gates = EngageGates(cfg, self.vehicle, self.session, self.flight, self.supervisor,

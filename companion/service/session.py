@@ -85,6 +85,9 @@ class VehicleSession:
                          target_component=cfg.target_component, clock=clock,
                          signing_key=cfg.signing_key)
         self.gates = TelemetryGates()
+        #: the tick reads the socket itself (the service); False: only what was read before it
+        #: (a lockstep harness reads after every simulated step: Link.poll's ``read``)
+        self.read_in_tick = True
         # the Kalman filter behind the gates (estimator.filter: kalman), companion.estimation.kalman
         self.kalman: KalmanEstimator | None = (KalmanEstimator(vehicle, cfg.kalman)
                                                if cfg.state_filter == "kalman" else None)
@@ -249,7 +252,7 @@ class VehicleSession:
 
     # -- messages ---------------------------------------------------------------------------
     def poll(self, now: float) -> None:
-        for msg in self.link.poll():
+        for msg in self.link.poll(read=self.read_in_tick):
             self.handle(msg, now)
 
     def _report_time(self, vehicle_s: float) -> float | None:

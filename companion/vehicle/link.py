@@ -404,8 +404,13 @@ class Link:
         return (self.clock() if now is None else now) - self.last_vehicle_heartbeat
 
     # -- receive ---------------------------------------------------------------------------
-    def poll(self, budget_s: float | None = None) -> list[Any]:
+    def poll(self, budget_s: float | None = None, *, read: bool = True) -> list[Any]:
         """Messages from the target vehicle waiting now, oldest first, without blocking.
+
+        ``read`` False: only what :meth:`receive` has already read is handled, nothing more is
+        read from the socket (a lockstep harness that reads after every simulated step, so that
+        what the emulator's thread wrote between two steps is read at a simulated time, not at
+        whatever moment of wall time the tick polled).
 
         Guarantees: reads until the socket is empty (``drained`` True) unless ``budget_s``
         (default ``poll_budget_s``) of wall time is spent first (``drained`` False,
@@ -428,7 +433,7 @@ class Link:
         while True:
             if not self._handle_buffered(out, now, deadline) or self.conn is None:
                 break           # budget spent, or the link closed while handling a frame
-            data = self._read()
+            data = self._read() if read or self._rx_failed is not None else b""
             if data is None:    # closed
                 break
             if not data:

@@ -10,6 +10,14 @@ reads what arrived (:func:`advance_reading`): the lockstep twin of the service's
 ticks (:func:`companion.vehicle.link.sleep_reading`), so that a message is stamped with the
 simulated time it arrived at, to one physics step (2.5 ms at 400 Hz), and a TIMESYNC round trip
 is the link's, not rounded up to the tick.
+
+The tick itself reads nothing (``VehicleSession.read_in_tick`` False), and its poll has no
+wall-clock budget (an injected clock). The emulator's thread answers and greets while time
+stands still (a new client's HEARTBEAT, a COMMAND_ACK, a routed GCS message), at whatever moment
+of wall time; had the tick read its socket, such a message would land in this tick or the next
+by the machine's load. Before this, one lockstep flight (a depth kick) ended on "stale
+telemetry" in 3 of 8 runs and on the depth limit in the others, diverging from the first
+HEARTBEAT; now every run reads every message at the same simulated time.
 """
 
 from __future__ import annotations
@@ -158,6 +166,7 @@ def flight(*, engage_now: bool = False, emulator: dict[str, Any] | None = None,
         if tuning:
             cfg = dataclasses.replace(cfg, kalman=dataclasses.replace(cfg.kalman or KalmanTuning(), **tuning))
         comp = Companion(cfg, engage_now=engage_now, clock=lambda: emu.time)
+        comp.session.read_in_tick = False       # read after each step only (module doc)
         if prepare:
             comp.prepare()
         with MavClient(emu.ports[0], source_system=250) as gcs:

@@ -949,6 +949,7 @@ def proxied_flight(*, engage_now: bool = False, emulator: dict[str, Any] | None 
                         tamper_up=tamper_up, max_seconds=600.0) as proxy:
             cfg = load_companion_config(config, connect=proxy.url, **overrides)
             comp = Companion(cfg, engage_now=engage_now, clock=lambda: emu.time)
+            comp.session.read_in_tick = False   # read after each step (sitl.harness.lockstep)
             comp.prepare()
             with MavClient(emu.ports[1], source_system=250) as gcs, \
                     MavClient(emu.ports[1], source_system=255, source_component=190) as topside:

@@ -359,11 +359,7 @@ def test_preflight_survives_lost_parameter_answers():
     from sitl.link_faults.proxy import FaultSpec, proxied_flight
 
     with proxied_flight(down=FaultSpec(loss=0.3, seed=3)) as f:
-        for _ in range(int(30 / 0.05)):
-            f.emu.advance(0.05)
-            rep = f.companion.tick(f.emu.time)
-            if rep.mode is Mode.STANDBY:
-                break
+        f.run_until(lambda rep: rep.mode is Mode.STANDBY, 30.0)
         assert f.companion.supervisor.mode is Mode.STANDBY
         assert f.companion.setup is not None
 

@@ -384,17 +384,18 @@ class TakeoverWatch:
         """Output script, before it is first seen holding: True once every motor output shows a
         recent command of ours (from then on outputs are judged); until then a report shows
         ArduSub's own outputs, a finding only ``take_hold`` s after :meth:`arm`."""
+        ch = self._channel_of_motor
         off = [(m, int(outputs[s - 1])) for m, s in self.servo_of_motor.items()
-               if s <= len(outputs) and not self._matches(int(outputs[s - 1]), self._recent(now, 8 + m))]
+               if s <= len(outputs) and not self._matches(int(outputs[s - 1]), self._recent(now, ch(m)))]
         if not off:
             self._held = True
             return True
         if now - self._armed_at > self.take_hold + 1e-9:
             motor, v = off[0]
             self._latch(Finding(Cause.NOT_FOLLOWING, f"motor {motor} output {v} us while "
-                                f"{self._latest(8 + motor)} us commanded, {now - self._armed_at:.2f} s after "
+                                f"{self._latest(ch(motor))} us commanded, {now - self._armed_at:.2f} s after "
                                 f"engage: the output script has not taken the outputs (is it running, "
-                                f"and are the companion's frames reaching it?)", channel=8 + motor, at=now))
+                                f"and are the companion's frames reaching it?)", channel=ch(motor), at=now))
         return False
 
     def _judge_output(self, now: float, motor: int, servo: int, ch: int,

@@ -58,8 +58,7 @@ HELP = ("a Raspberry Pi 4's tick from this machine's: n-body (published Pi 4 tim
 __all__ = ["HELP", "add_arguments", "run", "nbody_python", "nbody_c", "Pi4", "load_pi4",
            "estimate", "fitting_rate"]
 
-_PI = 3.141592653589793
-_SOLAR_MASS = 4.0 * _PI * _PI
+_SOLAR_MASS = 4.0 * math.pi * math.pi
 _DAYS = 365.24
 #: the Sun, Jupiter, Saturn, Uranus, Neptune: position (AU), velocity (AU/day), mass (solar)
 _BODIES = (
@@ -232,20 +231,20 @@ def load_pi4(path: str | os.PathLike[str] = "bench/pi4.yaml") -> Pi4:
 def estimate(loop: dict, r_py: float, r_c: float) -> dict:
     """The tick on the Pi from a ``rov-bench loop`` result (module doc): median and p99 by the
     split, the p99 bound by the larger ratio."""
-    def part(key: str) -> float:
-        v = loop.get(key, {}).get(stat)
+    def part(key: str, stat: str) -> float:
+        entry = loop.get(key)
+        v = entry.get(stat) if isinstance(entry, dict) else None
         if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
             raise ConfigError(f"the loop JSON has no finite {key}.{stat} (not a rov-bench loop result?)")
         return float(v)
     key = "tick_call_ms" if "tick_call_ms" in loop else "tick_ms"
     out: dict = {"tick_key": key}
     for stat in ("median", "p99"):
-        tick, solve = part(key), part("solve_ms")
-        solve = min(solve, tick)
+        tick = part(key, stat)
+        solve = min(part("solve_ms", stat), tick)
         out[f"{stat}_ms"] = (tick - solve) * r_py + solve * r_c
         out[f"{stat}_interpreted_ms"], out[f"{stat}_compiled_ms"] = tick - solve, solve
-    stat = "p99"
-    out["p99_bound_ms"] = part(key) * max(r_py, r_c)
+    out["p99_bound_ms"] = (out["p99_interpreted_ms"] + out["p99_compiled_ms"]) * max(r_py, r_c)
     return out
 
 

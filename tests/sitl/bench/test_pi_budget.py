@@ -57,6 +57,11 @@ def test_rov_bench_pi_without_a_loop_result_is_one_line_and_exit_2(tmp_path, cap
     bad.write_text("[1, 2]")
     assert cli.main(["pi", "--loop-json", str(bad)]) == 2
     assert "not a rov-bench loop result" in capsys.readouterr().err
+    bad.write_text('{"preset": "thrusters", "tick_ms": 5}')     # a number where stats belong
+    assert cli.main(["pi", "--loop-json", str(bad), "--python-steps", "1000", "--c-steps", "1000",
+                     "--repeats", "1", "--json", str(tmp_path / "pi.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "tick_ms.median" in err[0]
 
 
 def test_rov_bench_pi_writes_the_ratios_and_the_estimate(tmp_path, capsys):

@@ -37,7 +37,7 @@ from companion.service.settings import load_companion_config
 from sitl.emulator.core import Emulator
 from sitl.harness.clients import MavClient, heartbeat_each_second, running_emulator, sign_like_the_vehicle
 
-__all__ = ["Flight", "flight", "engage_by_pilot", "advance_reading", "DEEP_START"]
+__all__ = ["Flight", "flight", "engage_by_pilot", "advance_reading", "lockstep_companion", "DEEP_START"]
 
 #: where test flights start unless told otherwise: 12 m deep, so that the default mission (the
 #: sine, 10 m up and down) passes the companion's check against the water
@@ -56,6 +56,14 @@ def advance_reading(emu: Emulator, link: Any, seconds: float,
         if link.is_open:
             link.receive()
     return emu.time
+
+
+def lockstep_companion(cfg: Any, emu: Emulator, *, engage_now: bool = False) -> Companion:
+    """A companion on the emulator's simulated clock that reads its link only after each step
+    (``read_in_tick`` False, module doc): the one every lockstep harness flies."""
+    comp = Companion(cfg, engage_now=engage_now, clock=lambda: emu.time)
+    comp.session.read_in_tick = False
+    return comp
 
 
 @dataclass
@@ -165,8 +173,7 @@ def flight(*, engage_now: bool = False, emulator: dict[str, Any] | None = None,
         cfg = load_companion_config(config, connect=url, **overrides)
         if tuning:
             cfg = dataclasses.replace(cfg, kalman=dataclasses.replace(cfg.kalman or KalmanTuning(), **tuning))
-        comp = Companion(cfg, engage_now=engage_now, clock=lambda: emu.time)
-        comp.session.read_in_tick = False       # read after each step only (module doc)
+        comp = lockstep_companion(cfg, emu, engage_now=engage_now)
         if prepare:
             comp.prepare()
         with MavClient(emu.ports[0], source_system=250) as gcs:

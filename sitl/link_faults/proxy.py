@@ -936,9 +936,8 @@ def proxied_flight(*, engage_now: bool = False, emulator: dict[str, Any] | None 
                    tamper_down: Tamper | None = None, tamper_up: Tamper | None = None,
                    config: str = "companion.yaml", **overrides: Any) -> Iterator[ProxiedFlight]:
     """Emulator (lockstep, two loopback ports) + proxy + GCS (system 250) + companion."""
-    from companion.service.companion import Companion
     from companion.service.settings import load_companion_config
-    from sitl.harness.lockstep import DEEP_START
+    from sitl.harness.lockstep import DEEP_START, lockstep_companion
     from sitl.harness.clients import MavClient, running_emulator, sign_like_the_vehicle
 
     opts = dict(emulator or {})
@@ -948,8 +947,7 @@ def proxied_flight(*, engage_now: bool = False, emulator: dict[str, Any] | None 
         with FaultProxy(emu.ports[0], up=up, down=down, tamper_down=tamper_down,
                         tamper_up=tamper_up, max_seconds=600.0) as proxy:
             cfg = load_companion_config(config, connect=proxy.url, **overrides)
-            comp = Companion(cfg, engage_now=engage_now, clock=lambda: emu.time)
-            comp.session.read_in_tick = False   # read after each step (sitl.harness.lockstep)
+            comp = lockstep_companion(cfg, emu, engage_now=engage_now)
             comp.prepare()
             with MavClient(emu.ports[1], source_system=250) as gcs, \
                     MavClient(emu.ports[1], source_system=255, source_component=190) as topside:

@@ -248,10 +248,17 @@ class L1Adaptive:
         # unbiased: sigma_hat += -M Phi^-1 (V_tilde - e^{A_s Ts} V_tilde_prev)  (FOH predictor)
         k = self.expA if self.law == "paper" else np.ones(NU)
         self.gain = -M @ np.diag(k / self.Phi)
-        self.omega = np.array(cfg.omega_co, dtype=float)
-        self.alpha = np.exp(-self.omega * self.dt)
+        self._Phi_dt = self.Phi / self.dt
+        self._set_omega(np.array(cfg.omega_co, dtype=float))
         self.tau_max = np.asarray(tau_max, dtype=float)
+        self._neg_tau_max = -self.tau_max
         self.reset(np.zeros(12))
+
+    def _set_omega(self, omega: np.ndarray) -> None:
+        """The filter's bandwidth (rad/s per axis) and its discrete pole alpha = e^{-omega Ts}."""
+        self.omega = omega
+        self.alpha = np.exp(-self.omega * self.dt)
+        self._one_minus_alpha = 1.0 - self.alpha
 
     def reset(self, x: np.ndarray) -> None:
         """Start with the predictor on the measured velocity and no estimate."""
@@ -266,8 +273,7 @@ class L1Adaptive:
     def set_delay(self, delay_s: float) -> np.ndarray:
         """Bound the filter's bandwidth by the delay ``delay_s`` (s) from a disturbance to its
         compensation acting (:func:`delay_bandwidth`); returns the bandwidth now used."""
-        self.omega = delay_bandwidth(self.cfg.omega_co, delay_s, self.cfg.delay_phase)
-        self.alpha = np.exp(-self.omega * self.dt)
+        self._set_omega(delay_bandwidth(self.cfg.omega_co, delay_s, self.cfg.delay_phase))
         return self.omega.copy()
 
     def adopt(self, d_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -291,8 +297,8 @@ class L1Adaptive:
             self.sigma_hat = self.sigma_hat + d
 
     def _low_pass(self) -> tuple[np.ndarray, np.ndarray]:
-        tl = self.alpha * self.tau_l1 - (1.0 - self.alpha) * self.sigma_hat
-        self.tau_l1 = np.clip(tl, -self.tau_max, self.tau_max)
+        tl = self.alpha * self.tau_l1 - self._one_minus_alpha * self.sigma_hat
+        self.tau_l1 = np.minimum(np.maximum(tl, self._neg_tau_max), self.tau_max)   # np.clip, faster
         return self.tau_l1.copy(), self.sigma_hat.copy()
 
     def update(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -303,7 +309,7 @@ class L1Adaptive:
             self.sigma_hat = self.gain @ V_tilde
         else:
             # (FOH): V_tilde(k) = e V_tilde(k-1) + Phi (f_hat(k-1) - (V_k - V_{k-1}) / Ts)
-            V_tilde = self._ahead - self.Phi / self.dt * (V - self._V_prev)
+            V_tilde = self._ahead - self._Phi_dt * (V - self._V_prev)
             self.V_hat = V + V_tilde
             self.sigma_hat = self.sigma_hat + self.gain @ (V_tilde - self.expA * self._V_tilde_prev)
             self._V_tilde_prev = V_tilde

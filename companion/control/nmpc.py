@@ -760,8 +760,14 @@ class NMPC:
         self._reach_dt = np.arange(1, N + 1, dtype=float)[:, None] * (self._rate or 0.0)
         self._stage_lo = np.tile(self._u_lo, (N, 1))
         self._stage_hi = np.tile(self._u_hi, (N, 1))
+        self._set_tol()
         self._nodes = np.arange(self.ocp.N + 1, dtype=float)
         self.reset()
+
+    def _set_tol(self) -> None:
+        """The solver's tolerance on an input's bounds, relative to the input bounds (the stage
+        bounds lie within them)."""
+        self._tol = 1e-6 * np.maximum(np.abs(self._u_lo), np.abs(self._u_hi)) + 1e-9
 
     @property
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -782,6 +788,7 @@ class NMPC:
                 np.isfinite(lo).all() and np.isfinite(hi).all() and (lo <= hi).all()):
             raise ValueError(f"input bounds must be {self.nu} finite pairs with lower <= upper")
         self._u_lo, self._u_hi = lo, hi
+        self._set_tol()
         self._stage_lo[:] = lo
         self._stage_hi[:] = hi
         self._apply_stage_bounds()
@@ -906,7 +913,7 @@ class NMPC:
         X, U = self.ocp.split(r.w)
         lo, hi = self._stage_lo[0], self._stage_hi[0]
         u = U[0].copy()
-        tol = 1e-6 * np.maximum(np.abs(lo), np.abs(hi)) + 1e-9
+        tol = self._tol
         ok = (r.ok and bool(np.isfinite(r.w).all())
               and bool(((u >= lo - tol) & (u <= hi + tol)).all()))
         if ok:

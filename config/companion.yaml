@@ -53,6 +53,10 @@ output:
                                 # (with the script: the longest ROVOUT_TIMEOUT)
 engage:
   mode: GUIDED                  # the pilot engages the companion by selecting this ArduSub mode [5]
+  thruster_check_s: 3.0         # s after the mission starts: thrusts that cancel on a working vehicle (null
+                                # space of the allocation) find a thruster dead before engage within ~1.5 s
+                                # (companion/thrust/check.py); 0 = no check
+  thruster_check_n: 10.0        # N per thruster at most (less near a thrust bound)
 limits:
   max_depth: 100.0              # m (z down), BlueROV2 rated depth; release below this
   min_depth: -0.5               # m: release if the vehicle is more than 0.5 m above the surface datum

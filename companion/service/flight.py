@@ -36,6 +36,7 @@ from companion.safety.supervisor import Mode
 from companion.service.session import VehicleSession
 from companion.service.settings import CompanionConfig
 from companion.thrust.allocation import Allocator, thrusts_to_pwm
+from companion.thrust.check import CheckConfig, ThrusterCheck
 from companion.thrust.health import FILTER_RESPONSE_S, ThrusterHealth, replan_allocator
 from companion.thrust.thrusters import ThrusterConfig
 from companion.vehicle.ardusub import (MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING, PWM_MAX, PWM_MIN,
@@ -102,6 +103,7 @@ class Flight:
         self.controller: TrackingController | None = None
         # a dead thruster, seen in the L1's estimate (companion.thrust.health); built at preflight
         self.health: ThrusterHealth | None = None
+        self.check: ThrusterCheck | None = None   # the engage check (companion.thrust.check)
         self._f_told: np.ndarray | None = None   # thrusts through the filter's response lag
         self.reference: Any = None
         self.origin = np.zeros(3)
@@ -132,6 +134,27 @@ class Flight:
         self.output = output
         self.allocator = allocator
         self.health = ThrusterHealth(allocator.B, self.cfg.period, declared=self.thrusters.failed)
+        self.check = None
+
+    def start_check(self, t: float) -> None:
+        """The engage check of the thrusters (companion.thrust.check) from mission time ``t``: on
+        the allocation's columns, leaving out the motors already failed."""
+        self.check = None
+        if self.allocator is None or self.health is None or self.cfg.thruster_check_s <= 0:
+            return
+        cfg = CheckConfig(duration_s=self.cfg.thruster_check_s, amplitude_n=self.cfg.thruster_check_n)
+        failed = set(self.health.failed) | set(self.allocator.cfg.failed)
+        self.check = ThrusterCheck(self.allocator.B, self.cfg.period, cfg, failed=failed)
+        self.check.start(t)
+
+    def probed(self, t: float, result: ControlResult) -> ControlResult:
+        """``result`` with the engage check's thrusts added to its thrusts ``f`` while the
+        check runs (a thrust-level preset; ``B f`` unchanged), else ``result`` itself."""
+        check = self.check
+        if check is None or result.f is None or not check.active(t) or isinstance(self.output, MixerOutput):
+            return result
+        alloc = self.controller.allocator if self.controller is not None else self.allocator
+        return dataclasses.replace(result, f=check.probe(t, result.f, alloc.lower, alloc.upper))
 
     # -- the link's delay ----------------------------------------------------------------------
     def follow_delay(self, now: float) -> float | None:
@@ -283,6 +306,7 @@ class Flight:
         assert self.controller is not None
         self.controller.trajectory = reference
         self.controller.reset(x)
+        self.start_check(0.0)           # mission time of the first step
         log.info("mission started at %s: %s trajectory (%s), controller %s%s", np.round(x[:3], 2),
                  self.cfg.trajectory, self.cfg.placement, self.cfg.controller_preset,
                  " + L1" if self.cfg.use_l1 else "")
@@ -305,8 +329,15 @@ class Flight:
         self._f_told = np.array(f_cmd, dtype=float) if self._f_told is None \
             else self._f_told + k * (f_cmd - self._f_told)
         motor = self.health.update(t, sigma, f_cmd, result.tau, response_s=response)
+        check = self.check
+        if motor is None and check is not None:
+            found = check.judge(t, sigma)
+            if found is not None and found.motor not in self.health.failed:
+                motor = self.health.declare(found)
         if motor is None:
             return
+        if check is not None:
+            check.stop()          # one thruster named: the check's null space is not the plan's
         failure = self.health.failures[-1]
         log.warning("%s (%d left)", failure.message(), self.thrusters.n - len(self.health.failed))
         # the thrust it was commanded never acted: the estimate that took it for a disturbance
@@ -420,6 +451,7 @@ class Flight:
         if not np.isfinite(result.tau).all():
             self.counters.nonfinite += 1
             return self._fail(report, "non-finite wrench")
+        result = report.result = self.probed(t, result)
         self._watch_thrusters(t, result, d_hat)
         if isinstance(self.output, MixerOutput):
             self.output.command_wrench(result.tau)

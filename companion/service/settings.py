@@ -70,6 +70,8 @@ class CompanionConfig:
                                          # its reports of our overrides, companion.estimation.linkdelay) above
                                          # which the companion releases (link latency) and refuses to engage
     delay_window: float = 0.25           # s of samples whose median is the sample way
+    thruster_check_s: float = 3.0        # engage.thruster_check_s: the engage check's length (0: none)
+    thruster_check_n: float = 10.0       # engage.thruster_check_n: its amplitude per thruster, N
     state_filter: str = "kalman"         # estimator.filter: none (the gated samples) | kalman (companion.estimation.kalman)
     compensate_delay: bool = True        # estimator.compensate_delay: predict over the telemetry -> actuation delay
     velocity_check: bool = False         # estimator.velocity_check: displacement against the velocity's integral
@@ -178,6 +180,9 @@ _FIELDS: dict[str, tuple[str, str, object]] = {
     "release_mode": ("output", "release_mode", _mode("MANUAL", HOLDS_NO_HORIZONTAL_TARGET)),
     "max_override_time": ("output", "max_override_time", lambda s, k: s.number(k, 0.1, 10.0, 1.0)),
     "engage_mode": ("engage", "mode", _mode("GUIDED")),
+    "thruster_check_s": ("engage", "thruster_check_s", lambda s, k: s.number(k, 0.0, 60.0, 3.0)),
+    "thruster_check_n": ("engage", "thruster_check_n",
+                         lambda s, k: s.number(k, 0.0, 50.0, 10.0, lo_open=True)),
     "max_depth": ("limits", "max_depth", lambda s, k: s.number(k, 0.0, 300.0, 100.0)),
     "min_depth": ("limits", "min_depth", lambda s, k: s.number(k, -10.0, 300.0, -0.5)),
     "max_radius": ("limits", "max_radius", lambda s, k: s.number(k, 0.1, 10000.0, 200.0)),
@@ -269,7 +274,7 @@ def load_companion_config(path: str | os.PathLike[str] = "companion.yaml", **ove
                              "output_latency"],
                "loop": ["rate_hz", "stall_after"],
                "output": ["mode", "neutral_ticks", "param_timeout", "release_mode", "max_override_time"],
-               "engage": ["mode"], "limits": ["max_depth", "min_depth", "max_radius", "max_tilt",
+               "engage": ["mode", "thruster_check_s", "thruster_check_n"], "limits": ["max_depth", "min_depth", "max_radius", "max_tilt",
                                               "margin", "wrench_fraction"],
                "mission": ["trajectory", "placement", "duration", "fit", "waypoints", "approach",
                            "autopilot", "lawnmower"],

@@ -151,12 +151,15 @@ class ThrusterFailure:
     confidence: float      # R2 of the fit (module doc), in [0, 1]
     loss: float            # fitted gain a of (2): ~1 (above 1 while the window straddles T)
     explained_n: float     # size of the explained change of sigma_hat, N
+    by_check: bool = False  # named by the engage check (companion.thrust.check), not the watch
 
     def message(self) -> str:
         """One line for the log and the Rerun event."""
-        return (f"thruster {self.motor} failed (dead or stuck): the disturbance estimate follows "
-                f"its column (R2 {self.confidence:.2f}, loss gain {self.loss:.2f}, 1 = all of its thrust; "
-                f"{self.explained_n:.1f} N explained); re-planning on the others")
+        how = ("failed the engage check (dead): the disturbance estimate follows its share of the "
+               "check's thrusts") if self.by_check else \
+            "failed (dead or stuck): the disturbance estimate follows its column"
+        return (f"thruster {self.motor} {how} (R2 {self.confidence:.2f}, loss gain {self.loss:.2f}, "
+                f"1 = all of its thrust; {self.explained_n:.1f} N explained); re-planning on the others")
 
 
 def column_fits(y: np.ndarray, F: np.ndarray, B: np.ndarray, w: np.ndarray
@@ -317,15 +320,23 @@ class ThrusterHealth:
         if cand is None or self._count < self._nconfirm:
             return None
         a, r2, e = fits[cand]
-        failure = ThrusterFailure(cand, t, r2, a, e)
-        self.failed.add(cand)
+        return self.declare(ThrusterFailure(cand, t, r2, a, e))
+
+    def declare(self, failure: ThrusterFailure) -> int:
+        """``failure`` named (by this watch, or by the engage check): in :attr:`failed` and
+        :attr:`failures` from now on; returns its motor. ValueError for a motor that does not
+        exist or is already failed."""
+        if not 1 <= failure.motor <= self.n or failure.motor in self.failed:
+            raise ValueError(f"motor {failure.motor} cannot be named failed (1..{self.n}, "
+                             f"failed: {sorted(self.failed)})")
+        self.failed.add(failure.motor)
         self.failures.append(failure)
         self._candidate, self._count = None, 0
         # the history holds the failed thruster's signature: start afresh for the others
         self._d.clear()
         self._f.clear()
         log.warning("%s", failure.message())
-        return cand
+        return failure.motor
 
 
 def replan_allocator(thrusters: ThrusterConfig, directions: Sequence[int],
@@ -334,3 +345,4 @@ def replan_allocator(thrusters: ThrusterConfig, directions: Sequence[int],
     directions and ``failed`` added to those the configuration already declares failed."""
     cfg = thrusters.with_directions(directions)
     return Allocator(cfg.with_failed(sorted(set(cfg.failed) | {int(m) for m in failed})))
+

@@ -6,10 +6,10 @@
 # Flown through the companion's allocation at the vehicle file's 16 V (battery_v), the thruster
 # watch re-planning, the service's round trip; each row says whether the run was feasible (the
 # truth vehicle's wrench within its working thrusters' T200 bounds).
-# Measured (issue 22, 2 workers, 381 s, quiet): 143/1008 failed (NMPC 74, L1 + NMPC 69), 48/808 of
-# the feasible ones (NMPC 27, 93.3 % pass; L1 + NMPC 21, 94.8 %); all eight thrusters 1-3 % of the
-# feasible runs, motor 1 dead 6-9 %, motor 5 dead 18 / 4 %. Before (the +-50 box, B diag(alive) B+
-# tau, the one-sample L1 on the look-ahead state, the tight filter tuning): 690/1008 (64 % / 73 %).
+# Measured (issue 22, 2 workers, 294 s, quiet, with the engage check): 118/1008 failed (NMPC 59, L1 +
+# NMPC 59), 50/808 of the feasible ones (NMPC 29, 92.8 % pass; L1 + NMPC 21, 94.8 %); without the
+# check 143 (74 / 69) and 48 (27 / 21). Before (the +-50 box, B diag(alive) B+ tau, the one-sample
+# L1 on the look-ahead state, the tight filter tuning): 690/1008 (64 % / 73 %).
 name: full
 master_seed: 16
 duration_s: 10                 # 5 s transient + 5 s judged (most releases come at 5 s)

@@ -42,6 +42,8 @@
   (``Flight._watch_thrusters``: :class:`~companion.thrust.health.ThrusterHealth` on the L1's
   ``sigma_hat``, then ``replan_allocator`` and ``controller.set_failed``) runs every tick on a
   :class:`~companion.service.flight.Flight` that holds only the allocation (:func:`_watch`);
+  the engage check (:mod:`companion.thrust.check`: ``Flight.start_check`` at the start,
+  ``Flight.probed`` adding its null-space thrusts to each tick's) runs as in the service;
   the row has the motor it named (``thruster_named``, 0: none) and when
   (``thruster_named_t_s``, NaN: never). The plain NMPC has no L1: its watch reads the filter's
   disturbance estimate instead, as the service's does (on the raw samples it has none);
@@ -508,6 +510,7 @@ def _fly(spec: RunSpec) -> dict:
                 ctrl.reset(x)
                 # as the mission's start (flight.py): the vehicle's thrusters, none failed yet
                 ctrl.set_thrusters(watch.allocator.cfg)
+                watch.start_check(float(t[k]))
                 if with_disturbance:
                     ctrl.set_delay(compensation_delay(rtt, dt))
             t_ctrl = float(t[k]) + lookahead
@@ -530,7 +533,8 @@ def _fly(spec: RunSpec) -> dict:
         tau_hist[k] = tau
         real_tau = delivered = np.zeros(NU)     # neutral (1500 us x 8) gives exactly 0
         if r is not None and np.all(np.isfinite(r.tau)):
-            # flight.py's tick: the thruster watch, then the allocation to pulses
+            # flight.py's tick: the engage check's thrusts, the thruster watch, the pulses
+            r = watch.probed(float(t[k]), r)
             watch._watch_thrusters(float(t[k]), r, kf.disturbance if with_disturbance else None)
             if watch.health.failures and not named[0]:
                 named = (watch.health.failures[0].motor, watch.health.failures[0].t)

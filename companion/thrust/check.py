@@ -1,0 +1,233 @@
+"""The thruster check at engage: thrusts that cancel on a working vehicle, and a lock-in that
+names the thruster that does not give its share.
+
+Why. A thruster dead before engage (a cut cable, a jammed propeller) shows in the disturbance
+estimate only as its share of the thrusts the plan commands; the thruster watch
+(:mod:`companion.thrust.health`) names it when that share varies enough to be told from the
+current and the model error. On the robustness campaign (``config/campaigns/full.yaml``, every
+dead motor dead from the start) it named the dead motor in 59-118 of 168 runs per motor and
+controller, at a median 2.6-3.5 s after the start, and most of the runs that failed while
+feasible had a dead motor. Told the dead motor at 1 s (an oracle), 38 failing seed pairs went
+from 27 / 21 failures (NMPC / L1 + NMPC) to 7 / 8; at 2 s, 9 / 9.
+
+What. For ``duration_s`` after the mission starts, the companion adds to the thrusts ``f`` it
+commands a probe ``n`` in the null space of the working thrusters' columns (``B n = 0``)::
+
+    n(t) = A s(t) sum_g V[:, g] sin(2 pi h_g t)
+
+``V`` a basis of null(B) with each column scaled to max |V| = 1 (on the Heavy one column holds
+the four horizontal thrusters and one the four vertical ones), ``h_g`` one frequency per column,
+``A`` the amplitude (N), and ``s(t)`` in [0, 1] the largest scale that keeps ``f + n`` within the
+thrust bounds (a saturated thruster: less probe or none). With every thruster working the
+vehicle gets ``B (f + n) = B f``: the plan, the L1 and the filter see nothing. With thruster
+``j`` dead it misses ``b_j n_j(t)``: a sine at the frequency of ``j``'s column, along ``b_j``.
+
+The lock-in. Over the last ``window_s`` the evidence ``y`` (what the watch reads: the L1's
+``sigma_hat``, or with NMPC alone the filter's disturbance estimate) is fitted, for each
+column ``g``, by least squares on a constant and on ``S = s sin(w_g t)``, ``C = s cos(w_g t)``
+(the probe at any phase: the link's delay and the estimate's lag shift it). The in-band part
+``Y_g = a_S S + a_C C`` (6-D in time) is the response to the probe. For each thruster ``j`` of
+column ``g``, with the weighted inner product of :mod:`companion.thrust.health`:
+
+- ``gain_j = |<b_j, (a_S, a_C)>| / (<b_j, b_j> A |V_jg|)``, the fraction of its probe missing
+  (1: dead);
+- ``R2_j``, the share of the in-band energy along ``b_j``;
+- ``E_j``, the explained size in N.
+
+Thruster ``j`` is the candidate at a tick when ``R2_j >= r2_min``, no other comes within
+``margin``, ``gain_min <= gain_j <= gain_max`` and ``E_j >= explained_min``; it is named when it
+has been the candidate on ``confirm_s`` of consecutive ticks. The check ends at ``duration_s``,
+or as soon as a thruster is named (by it or by the watch, which keeps running).
+
+Its limit: the probe moves all four thrusters of a column with one sine, so two thrusters
+whose columns differ only in the sign of the force against the moments (the Heavy's diagonal
+pairs: 1 and 4, 5 and 8; 2 and 3, 6 and 7) are told apart only by the moments' phase against
+the forces', and the filter's moment estimate lags its force estimate by up to a quarter
+period here. The lag of the forces behind the probe was no help: over 42 campaign runs with
+motor 1 dead it was spread over the whole circle (the link's delay, the filter's response).
+
+Tried and not kept (full campaign, 1008 runs; feasible failures NMPC / L1 + NMPC of 404, all
+runs of 504, dead motor named for another of 336 each):
+
+- no confirmation: 21 / 21 feasible, 51 / 56 all, 23 / 20 named for another (the watch alone:
+  27 / 21, 74 / 69, 16 / 6): fewer failures, but a dead 5 taken for 8 three times as often;
+- the forces' lag behind the probe within -45..160 deg to tell the pairs apart: 41 / 39
+  feasible, motor 1 taken for 4 in 52 / 61 runs;
+- the start's slow transient fitted too (``t``, ``t^2``): it took part of the probe with it over
+  so short a window (three runs: named at 3.75 s or never, against 1.45 s without).
+
+Measured with the defaults (``rov-bench campaign``, full.yaml, against the watch alone): feasible
+runs failed NMPC 27 -> 29 and L1 + NMPC 21 -> 21 of 404, all runs 74 -> 59 and 69 -> 59 of 504;
+the dead motor named right NMPC 226 -> 249 and L1 + NMPC 177 -> 223 of 336 (motor 1: 112 -> 125
+and 118 -> 128; motor 5: 114 -> 124 and 59 -> 95), at a median of 2.2-2.45 s (was 2.6-3.45 s);
+named for another 16 -> 15 and 6 -> 13; a healthy motor named in intact runs 34 -> 36 and
+35 -> 32 of 168.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+import numpy as np
+
+from companion.thrust.health import ThrusterFailure
+
+__all__ = ["CheckConfig", "ThrusterCheck"]
+
+
+@dataclass(frozen=True)
+class CheckConfig:
+    """Tuning of :class:`ThrusterCheck` (module doc): times in s, forces in N, frequencies in Hz.
+    ``duration_s`` and ``amplitude_n`` are companion.yaml's ``engage.thruster_check_s`` and
+    ``engage.thruster_check_n``."""
+
+    duration_s: float = 3.0
+    amplitude_n: float = 10.0
+    hz: tuple[float, ...] = (0.7, 1.1)
+    window_s: float = 1.5
+    confirm_s: float = 0.25
+    r2_min: float = 0.7
+    margin: float = 0.15
+    gain_min: float = 0.5
+    gain_max: float = 1.7
+    explained_min: float = 1.5
+    torque_scale_m: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.duration_s) and 0.0 <= self.duration_s <= 60.0):
+            raise ValueError(f"thruster check duration {self.duration_s!r} s: must be in [0, 60]")
+        if not (math.isfinite(self.amplitude_n) and 0.0 < self.amplitude_n <= 50.0):
+            raise ValueError(f"thruster check amplitude {self.amplitude_n!r} N: must be in (0, 50]")
+        if not self.hz or any(not (0.0 < h < 10.0) for h in self.hz):
+            raise ValueError(f"thruster check frequencies {self.hz!r} Hz: each in (0, 10)")
+
+
+class ThrusterCheck:
+    """The engage check of the thrusters ``B`` (6 x n) at the tick ``period`` (module doc);
+    ``failed``: motors known dead (left out of the probe). :meth:`start` it at the mission's
+    start, pass every commanded ``f`` through :meth:`probe` and every tick's evidence to
+    :meth:`judge`."""
+
+    def __init__(self, B: Any, period: float, config: CheckConfig | None = None,
+                 failed: Iterable[int] = ()) -> None:
+        from scipy.linalg import null_space
+
+        self.cfg = c = config or CheckConfig()
+        self.B = np.array(B, dtype=float)
+        self.n = self.B.shape[1]
+        self.period = float(period)
+        alive = [j for j in range(self.n) if j + 1 not in {int(m) for m in failed}]
+        V = np.zeros((self.n, 0))
+        if alive:
+            Va = null_space(self.B[:, alive])
+            V = np.zeros((self.n, Va.shape[1]))
+            V[alive] = Va
+        V = V[:, : len(c.hz)]
+        self.V = V / np.abs(V).max(axis=0) if V.size else V
+        self.omega = 2.0 * math.pi * np.array(c.hz[: self.V.shape[1]], dtype=float)
+        self._w = np.array([1.0] * 3 + [1.0 / c.torque_scale_m ** 2] * 3)
+        self._nw = max(4, int(round(c.window_s / self.period)))
+        self._nconfirm = max(1, int(round(c.confirm_s / self.period)))
+        self._t0: float | None = None
+        self._y: deque[np.ndarray] = deque(maxlen=self._nw)
+        self._ts: deque[tuple[float, float]] = deque(maxlen=self._nw)
+        self._scale = 0.0
+        self._candidate: int | None = None
+        self._count = 0
+        self.last: list[tuple[float, float, int, float]] = []   #: (R2, gain, motor, E), best first
+
+    def start(self, t: float) -> None:
+        """Begin the check at ``t`` (the caller's clock, s); nothing happens if it has no probe."""
+        self._t0 = t if self.V.shape[1] and self.cfg.duration_s > 0 else None
+        self._y.clear()
+        self._ts.clear()
+        self._candidate, self._count = None, 0
+
+    def stop(self) -> None:
+        self._t0 = None
+
+    def active(self, t: float) -> bool:
+        return self._t0 is not None and 0.0 <= t - self._t0 < self.cfg.duration_s
+
+    def probe(self, t: float, f: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        """``f`` plus the probe at ``t``, scaled to stay within [lower, upper] (a new array);
+        ``f`` itself when the check is not active."""
+        if not self.active(t):
+            self._scale = 0.0
+            return f
+        assert self._t0 is not None
+        n = self.cfg.amplitude_n * (self.V @ np.sin(self.omega * (t - self._t0)))
+        up, down = n > 1e-12, n < -1e-12
+        s = 1.0
+        if up.any():
+            s = min(s, float(np.min(np.maximum(upper[up] - f[up], 0.0) / n[up])))
+        if down.any():
+            s = min(s, float(np.min(np.maximum(f[down] - lower[down], 0.0) / -n[down])))
+        self._scale = s
+        return f + s * n
+
+    def judge(self, t: float, evidence: Any) -> ThrusterFailure | None:
+        """This tick's evidence (6,) into the lock-in; the thruster it names (once), else None."""
+        if not self.active(t):
+            return None
+        assert self._t0 is not None
+        y = np.asarray(evidence, dtype=float).ravel()
+        if y.size != 6 or not np.isfinite(y).all():
+            self._y.clear()
+            self._ts.clear()
+            return None
+        self._y.append(y.copy())
+        self._ts.append((t - self._t0, self._scale))
+        if len(self._y) < self._nw:
+            return None
+        cand = self._fit()
+        if cand is None or cand[2] != self._candidate:
+            self._candidate, self._count = (None, 0) if cand is None else (cand[2], 1)
+        else:
+            self._count += 1
+        if cand is None or self._count < self._nconfirm:
+            return None
+        r2, gain, motor, e = cand
+        self.stop()
+        return ThrusterFailure(motor, t, r2, gain, e, by_check=True)
+
+    def _fit(self) -> tuple[float, float, int, float] | None:
+        Y = np.array(self._y)
+        ts = np.array(self._ts)
+        tt, sc = ts[:, 0], ts[:, 1]
+        w = self._w
+        ranked: list[tuple[float, float, int, float]] = []
+        for g, om in enumerate(self.omega):
+            S, C = sc * np.sin(om * tt), sc * np.cos(om * tt)
+            X = np.column_stack([np.ones_like(tt), S, C])
+            coef, *_ = np.linalg.lstsq(X, Y, rcond=None)
+            resp = coef[1:]                              # (2, 6): the in-band response
+            band = X[:, 1:] @ resp                       # (k, 6)
+            total = float(np.einsum("ki,ki,i->", band, band, w))
+            if total <= 0.0:
+                continue
+            for j in np.nonzero(np.abs(self.V[:, g]) > 0.5)[0]:
+                b = self.B[:, j]
+                bw = b * w
+                bb = float(b @ bw)
+                if bb <= 1e-12:
+                    continue
+                ab = resp @ bw / bb                      # (2,): the fit along b_j
+                fit = X[:, 1:] @ ab
+                e_j = float(fit @ fit) * bb
+                gain = math.hypot(*ab) / (self.cfg.amplitude_n * abs(self.V[j, g]))
+                ranked.append((e_j / total, gain, int(j) + 1, math.sqrt(e_j / len(tt))))
+        ranked.sort(reverse=True)
+        self.last = ranked[:3]
+        if not ranked:
+            return None
+        c = self.cfg
+        r2, gain, motor, e = ranked[0]
+        rival = ranked[1][0] if len(ranked) > 1 else 0.0
+        if r2 >= c.r2_min and r2 - rival >= c.margin and c.gain_min <= gain <= c.gain_max \
+                and e >= c.explained_min:
+            return ranked[0]
+        return None

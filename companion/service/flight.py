@@ -153,7 +153,8 @@ class Flight:
         check = self.check
         if check is None or result.f is None or not check.active(t) or isinstance(self.output, MixerOutput):
             return result
-        alloc = self.controller.allocator if self.controller is not None else self.allocator
+        assert self.controller is not None         # result.f: the thrust-level controller's
+        alloc = self.controller.allocator
         return dataclasses.replace(result, f=check.probe(t, result.f, alloc.lower, alloc.upper))
 
     # -- the link's delay ----------------------------------------------------------------------

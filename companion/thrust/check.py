@@ -73,7 +73,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from companion.thrust.health import ThrusterFailure
+from companion.thrust.health import ThrusterFailure, wrench_weights
 
 __all__ = ["CheckConfig", "ThrusterCheck"]
 
@@ -128,7 +128,15 @@ class ThrusterCheck:
         V = V[:, : len(c.hz)]
         self.V = V / np.abs(V).max(axis=0) if V.size else V
         self.omega = 2.0 * math.pi * np.array(c.hz[: self.V.shape[1]], dtype=float)
-        self._w = np.array([1.0] * 3 + [1.0 / c.torque_scale_m ** 2] * 3)
+        self._w = w = wrench_weights(c.torque_scale_m)
+        # per probe column: its thrusters j with b_j W and <b_j, b_j> (constant: computed once)
+        self._members: list[list[tuple[int, np.ndarray, float]]] = [[] for _ in range(self.V.shape[1])]
+        for g, members in enumerate(self._members):
+            for j in np.nonzero(np.abs(self.V[:, g]) > 0.5)[0]:
+                bw = self.B[:, j] * w
+                bb = float(self.B[:, j] @ bw)
+                if bb > 1e-12:
+                    members.append((int(j), bw, bb))
         self._nw = max(4, int(round(c.window_s / self.period)))
         self._nconfirm = max(1, int(round(c.confirm_s / self.period)))
         self._t0: float | None = None
@@ -209,17 +217,12 @@ class ThrusterCheck:
             total = float(np.einsum("ki,ki,i->", band, band, w))
             if total <= 0.0:
                 continue
-            for j in np.nonzero(np.abs(self.V[:, g]) > 0.5)[0]:
-                b = self.B[:, j]
-                bw = b * w
-                bb = float(b @ bw)
-                if bb <= 1e-12:
-                    continue
+            for j, bw, bb in self._members[g]:
                 ab = resp @ bw / bb                      # (2,): the fit along b_j
                 fit = X[:, 1:] @ ab
                 e_j = float(fit @ fit) * bb
                 gain = math.hypot(*ab) / (self.cfg.amplitude_n * abs(self.V[j, g]))
-                ranked.append((e_j / total, gain, int(j) + 1, math.sqrt(e_j / len(tt))))
+                ranked.append((e_j / total, gain, j + 1, math.sqrt(e_j / len(tt))))
         ranked.sort(reverse=True)
         self.last = ranked[:3]
         if not ranked:

@@ -162,6 +162,12 @@ class ThrusterFailure:
                 f"1 = all of its thrust; {self.explained_n:.1f} N explained); re-planning on the others")
 
 
+def wrench_weights(torque_scale_m: float) -> np.ndarray:
+    """The diagonal of ``W`` (module doc): forces as they are, torques as forces at
+    ``torque_scale_m``."""
+    return np.array([1.0] * 3 + [1.0 / torque_scale_m ** 2] * 3)
+
+
 def column_fits(y: np.ndarray, F: np.ndarray, B: np.ndarray, w: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The fit (2) of the module doc for every column at once: ``(a, R2, E)``, each (m,).
@@ -211,7 +217,7 @@ class ThrusterHealth:
         self.n = self.B.shape[1]
         self.period = float(period)
         c = self.cfg
-        self._w = np.array([1.0] * 3 + [1.0 / c.torque_scale_m ** 2] * 3)
+        self._w = wrench_weights(c.torque_scale_m)
         self._nw = max(3, int(round(c.window_s / period)))
         self._nb = max(1, int(round(c.baseline_s / period)))
         self._nconfirm = max(1, int(round(c.confirm_s / period)))
@@ -345,4 +351,3 @@ def replan_allocator(thrusters: ThrusterConfig, directions: Sequence[int],
     directions and ``failed`` added to those the configuration already declares failed."""
     cfg = thrusters.with_directions(directions)
     return Allocator(cfg.with_failed(sorted(set(cfg.failed) | {int(m) for m in failed})))
-

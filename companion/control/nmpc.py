@@ -623,13 +623,14 @@ class RtiBackend:
         self._ubz[self._iu_q] = hi
 
     def solve(self, p: np.ndarray, w0: np.ndarray | None, lam_w: np.ndarray | None,
-              lam_g: np.ndarray | None, shift: tuple[np.ndarray, int] | None = None
-              ) -> BackendResult:
+              lam_g: np.ndarray | None, shift: tuple[np.ndarray, int] | None = None,
+              rate: bool = False) -> BackendResult:
         """One RTI tick (or a cold start's SQP) from the guess ``w0``, or, with ``shift`` =
         (plan, k), from the stored plan shifted by k whole intervals (done in C on the direct
-        path; node 0 is always p's x_0)."""
+        path; node 0 is always p's x_0). ``rate``: the direct path forms the inputs' rate
+        bounds itself (:class:`companion.control.rti_direct.DirectRti`)."""
         if self.direct is not None:
-            return self._solve_direct(p, w0, lam_w, shift)
+            return self._solve_direct(p, w0, lam_w, shift, rate)
         if w0 is None:
             w0 = self._shifted_guess(p, *shift)
         return self._solve_conic(p, w0, lam_w)
@@ -643,7 +644,7 @@ class RtiBackend:
         return self.ocp.join(X, U[np.minimum(kx[:N], N - 1)])
 
     def _solve_direct(self, p: np.ndarray, w0: np.ndarray | None, lam_w: np.ndarray | None,
-                      shift: tuple[np.ndarray, int] | None) -> BackendResult:
+                      shift: tuple[np.ndarray, int] | None, rate: bool = False) -> BackendResult:
         cfg = self.ocp.cfg
         cold = lam_w is None
         iters = cfg.max_iter if cold else cfg.sqp_iterations
@@ -662,9 +663,12 @@ class RtiBackend:
         status, done, compiled_ms = "not run", 0, 0.0
         w = d.wprev
         for it in range(iters):
-            st = d(k)
+            st = d(k, rate)
             compiled_ms += info[2] + info[3]
             done = it + 1
+            if st == -2:
+                self.compiled_ms = compiled_ms
+                return BackendResult(wout.copy(), None, None, False, "non-finite input", 0, math.nan)
             if st != 0:
                 self.compiled_ms = compiled_ms
                 return BackendResult(wout.copy(), None, None, False, f"QP failed: {int(st)}",
@@ -758,8 +762,17 @@ class NMPC:
                       if cfg.inputs == "thrusts" and cfg.thrust_rate_max is not None else None)
         # node k may move (k + 1) rate dt from the last applied input (rate bound)
         self._reach_dt = np.arange(1, N + 1, dtype=float)[:, None] * (self._rate or 0.0)
-        self._stage_lo = np.tile(self._u_lo, (N, 1))
-        self._stage_hi = np.tile(self._u_hi, (N, 1))
+        d = getattr(self.backend, "direct", None)
+        if d is not None:
+            # the C call writes node k's bounds straight into these (rate bound, module doc)
+            self._stage_lo = d.stage_lo.reshape(N, self.nu)
+            self._stage_hi = d.stage_hi.reshape(N, self.nu)
+            self._stage_lo[:] = self._u_lo
+            self._stage_hi[:] = self._u_hi
+            d.reach[:] = np.broadcast_to(self._reach_dt, (N, self.nu)).ravel()
+        else:
+            self._stage_lo = np.tile(self._u_lo, (N, 1))
+            self._stage_hi = np.tile(self._u_hi, (N, 1))
         self._set_tol()
         self._nodes = np.arange(self.ocp.N + 1, dtype=float)
         self.reset()
@@ -768,6 +781,9 @@ class NMPC:
         """The solver's tolerance on an input's bounds, relative to the input bounds (the stage
         bounds lie within them)."""
         self._tol = 1e-6 * np.maximum(np.abs(self._u_lo), np.abs(self._u_hi)) + 1e-9
+        d = getattr(self.backend, "direct", None)
+        if d is not None:     # what the C call checks against (rti_direct)
+            d.ulo[:], d.uhi[:], d.tol[:] = self._u_lo, self._u_hi, self._tol
 
     @property
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -877,47 +893,66 @@ class NMPC:
         """:meth:`solve` from the OCP's parameter vector ``p`` = [x0, vec(X_R), vec(u_R),
         u_prev] (:meth:`OCP.params`), e.g. formed by compiled code (the controller's fast path)."""
         N = self.ocp.N
+        k = self._whole_shift(t)
+        d = getattr(self.backend, "direct", None)
+        if k is not None and d is not None:
+            return self._solve_shifted(t, p, k, d)
         if not np.isfinite(p).all():
             return NMPCResult(np.zeros(NU), False, "non-finite input", 0.0)
         x0 = p[:NX]
         if self._rate is not None:
             self._rate_bounds(p[-self.nu:])
-        k = self._whole_shift(t)
-        shift = None
-        if k is not None and getattr(self.backend, "direct", None) is not None:
-            # a whole number of intervals: the backend shifts the stored plan itself
-            w0, shift = None, (self._w, k)
-            lam_w, lam_g = self._lam_w, self._lam_g
+        sh = self._shifted(t)
+        if sh is None:
+            # cold start: the reference inputs and the state held at x0 (x_0 exact)
+            o = NX * (N + 2)
+            tau_ref = p[o: o + self.nu * N].reshape(N, self.nu)
+            Xg = np.repeat(x0[None, :], N + 1, axis=0)
+            Ug = np.clip(tau_ref, self._stage_lo, self._stage_hi)
+            lam_w = lam_g = None
         else:
-            sh = self._shifted(t)
-            if sh is None:
-                # cold start: the reference inputs and the state held at x0 (x_0 exact)
-                o = NX * (N + 2)
-                tau_ref = p[o: o + self.nu * N].reshape(N, self.nu)
-                Xg = np.repeat(x0[None, :], N + 1, axis=0)
-                Ug = np.clip(tau_ref, self._stage_lo, self._stage_hi)
-                lam_w = lam_g = None
-            else:
-                Xg, Ug = sh      # fresh arrays
-                Xg[0] = x0
-                lam_w, lam_g = self._lam_w, self._lam_g
-            w0 = self.ocp.join(Xg, Ug)
+            Xg, Ug = sh      # fresh arrays
+            Xg[0] = x0
+            lam_w, lam_g = self._lam_w, self._lam_g
+        w0 = self.ocp.join(Xg, Ug)
         t0 = time.perf_counter()
         try:
-            r = (self.backend.solve(p, w0, lam_w, lam_g) if shift is None
-                 else self.backend.solve(p, w0, lam_w, lam_g, shift))
+            r = self.backend.solve(p, w0, lam_w, lam_g)
         except RuntimeError as exc:  # CasADi evaluation errors
             ms = (time.perf_counter() - t0) * 1e3
             return NMPCResult(np.zeros(NU), False, f"error: {exc}".splitlines()[0], ms)
         ms = (time.perf_counter() - t0) * 1e3
-        X, U = self.ocp.split(r.w)
         lo, hi = self._stage_lo[0], self._stage_hi[0]
-        u = U[0].copy()
+        u = r.w[NX * (N + 1): NX * (N + 1) + self.nu].copy()
         tol = self._tol
         ok = (r.ok and bool(np.isfinite(r.w).all())
               and bool(((u >= lo - tol) & (u <= hi + tol)).all()))
         if ok:
             u = np.minimum(np.maximum(u, lo), hi)  # clip the solver's tolerance overshoot
+        return self._result(t, r, u, ok, ms)
+
+    def _solve_shifted(self, t: float, p: np.ndarray, k: int, d: DirectRti) -> NMPCResult:
+        """solve_params from the stored plan shifted by ``k`` whole intervals on the direct
+        path: the shift, the rate bounds and the checks of ``p``, of the solution and of its
+        first input are all in the C call (:class:`companion.control.rti_direct.DirectRti`)."""
+        t0 = time.perf_counter()
+        r = self.backend.solve(p, None, self._lam_w, self._lam_g, (self._w, k),
+                               self._rate is not None)
+        ms = (time.perf_counter() - t0) * 1e3
+        info = d.info
+        if info[0] == -2:
+            return NMPCResult(np.zeros(NU), False, "non-finite input", 0.0)
+        ok = r.ok and info[4] == 1.0 and info[5] == 1.0
+        o = NX * (self.ocp.N + 1)
+        u = d.u0.copy() if ok else r.w[o: o + self.nu].copy()
+        return self._result(t, r, u, ok, ms)
+
+    def _result(self, t: float, r: BackendResult, u: np.ndarray, ok: bool, ms: float
+                ) -> NMPCResult:
+        """The solve's result with ``u`` its first input (clipped when ``ok``); a good plan is
+        kept for the next warm start."""
+        X, U = self.ocp.split(r.w)
+        if ok:
             self._w, self._lam_w, self._lam_g, self._plan_t = r.w, r.lam_w, r.lam_g, t
             self.tau_prev = u.copy()
         if self.ocp.B is None:

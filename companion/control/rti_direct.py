@@ -14,7 +14,11 @@ one C function, compiled once and cached like the other generated code
    gradients) instead of one sparse constraint matrix;
 3. HPIPM (the copy the CasADi wheel ships, ``libhpipm.so`` beside ``libcasadi.so``, linked by
    absolute run path), its dimensions, workspace, Hessian and box indices set up once;
-4. the solution written as the OCP's decision vector ``w``.
+4. the solution written as the OCP's decision vector ``w``;
+5. the checks the caller would make in Python: ``p`` finite (else nothing is solved), the
+   solution finite, its first input within node 0's bounds (to the solver's tolerance) and
+   clipped to them; with a thrust-rate limit, the inputs' bounds at every node from the last
+   applied input (:meth:`companion.control.nmpc.NMPC._rate_bounds`'s rule).
 
 The QP is the one :class:`RtiBackend` gives CasADi, posed as CasADi's interface poses it
 (Hessian and gradient halved, infinities at +-1e8, mode ``speed_abs`` with the backend's
@@ -47,6 +51,7 @@ _SHIM = r"""
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
+#include <math.h>
 #include <hpipm_d_ocp_qp_ipm.h>
 #include <hpipm_d_ocp_qp_dim.h>
 #include <hpipm_d_ocp_qp.h>
@@ -59,10 +64,13 @@ int DATA_FN_work(casadi_int* sz_arg, casadi_int* sz_res, casadi_int* sz_iw, casa
 #define NX 12
 
 typedef struct {
-    int N, nu, nw, nq;
+    int N, nu, nw, nq, np;
     /* bound buffers (owned by Python) */
     const double *p, *wprev, *lbz, *ubz;
     double *wout, *info;
+    /* the inputs' bounds, rate reach and tolerance (in); the stage bounds and u_0 (out) */
+    const double *ulo, *uhi, *reach, *tol;
+    double *stage_lo, *stage_hi, *u0;
     /* QP data */
     double *A, *B, *b, *g, *guess;
     /* casadi work */
@@ -98,12 +106,16 @@ void rti_free(rti_mem* m) {
 rti_mem* rti_create(int N, int nu, const double* R, const double* Qs, const double* P,
                     int iter_max, double mu0, int warm_start, int nbxs, const int* idxbx,
                     const double* p, const double* wprev, const double* lbz, const double* ubz,
-                    double* wout, double* info) {
+                    double* wout, double* info, int np, const double* ulo, const double* uhi,
+                    const double* reach, const double* tol, double* stage_lo, double* stage_hi,
+                    double* u0) {
     rti_mem* m = calloc(1, sizeof(rti_mem));
     if (!m) return 0;
     int k, i;
     m->N = N; m->nu = nu; m->nw = NX * (N + 1) + nu * N; m->nq = nu * N + NX * N;
     m->p = p; m->wprev = wprev; m->lbz = lbz; m->ubz = ubz; m->wout = wout; m->info = info;
+    m->np = np; m->ulo = ulo; m->uhi = uhi; m->reach = reach; m->tol = tol;
+    m->stage_lo = stage_lo; m->stage_hi = stage_hi; m->u0 = u0;
     m->A = calloc(NX * NX * (N > 1 ? N - 1 : 1), sizeof(double));
     m->B = calloc(NX * nu * N, sizeof(double));
     m->b = calloc(NX * N, sizeof(double));
@@ -170,11 +182,27 @@ rti_mem* rti_create(int N, int nu, const double* R, const double* Qs, const doub
 }
 
 /* one QP of the iteration. shift >= 0: the guess is wprev shifted by that many intervals;
-   shift < 0: wprev is the guess. Node 0 of the guess is x0 = p[0:12]. The solution goes to wout.
-   info = [status, iterations, data ms, HPIPM ms]. Returns HPIPM's status. */
-int rti_solve(rti_mem* m, int shift) {
+   shift < 0: wprev is the guess. Node 0 of the guess is x0 = p[0:12]. rate != 0: the inputs'
+   bounds at node k are the bounds [ulo, uhi] intersected with u_prev +- reach[k] (u_prev the last
+   nu entries of p; the bounds win), written to stage_lo / stage_hi; rate == 0: lbz / ubz's.
+   The solution goes to wout and its u_0, clipped to node 0's bounds, to u0.
+   info = [status, iterations, data ms, HPIPM ms, wout finite, u_0 within node 0's bounds + tol].
+   Returns HPIPM's status, or -2 (nothing solved) when p is not finite. */
+int rti_solve(rti_mem* m, int shift, int rate) {
     int N = m->N, nu = m->nu, k, i, src;
     double t0 = now_ms();
+    for (i = 0; i < m->np; ++i)
+        if (!isfinite(m->p[i])) { m->info[0] = -2; m->info[4] = 0; m->info[5] = 0; return -2; }
+    if (rate) {
+        const double* up = m->p + m->np - nu;
+        for (k = 0; k < N; ++k)
+            for (i = 0; i < nu; ++i) {
+                double lo = m->ulo[i], hi = m->uhi[i], r = m->reach[nu * k + i];
+                double a = up[i] - r > lo ? up[i] - r : lo, b = up[i] + r < hi ? up[i] + r : hi;
+                m->stage_lo[nu * k + i] = a < hi ? a : hi;
+                m->stage_hi[nu * k + i] = b > lo ? b : lo;
+            }
+    }
     const double* wp = m->wprev;
     double* gs = m->guess;
     const double* Up = wp + NX * (N + 1);
@@ -216,8 +244,8 @@ int rti_solve(rti_mem* m, int shift) {
         }
         if (k < N) {
             d_ocp_qp_set_r(k, (double*) g + o, &m->qp);
-            d_ocp_qp_set_lbu(k, (double*) lb + o, &m->qp);
-            d_ocp_qp_set_ubu(k, (double*) ub + o, &m->qp);
+            d_ocp_qp_set_lbu(k, rate ? m->stage_lo + nu * k : (double*) lb + o, &m->qp);
+            d_ocp_qp_set_ubu(k, rate ? m->stage_hi + nu * k : (double*) ub + o, &m->qp);
             o += nu;
         }
     }
@@ -229,8 +257,17 @@ int rti_solve(rti_mem* m, int shift) {
     memcpy(wo, m->p, NX * sizeof(double));
     for (k = 1; k <= N; ++k) d_ocp_qp_sol_get_x(k, &m->sol, wo + NX * k);
     for (k = 0; k < N; ++k) d_ocp_qp_sol_get_u(k, &m->sol, wo + NX * (N + 1) + nu * k);
+    int finite = 1, within = 1;
+    for (i = 0; i < m->nw; ++i) if (!isfinite(wo[i])) { finite = 0; break; }
+    const double* u = wo + NX * (N + 1);
+    const double *l0 = rate ? m->stage_lo : lb, *h0 = rate ? m->stage_hi : ub;
+    for (i = 0; i < nu; ++i) {
+        if (!(u[i] >= l0[i] - m->tol[i] && u[i] <= h0[i] + m->tol[i])) within = 0;
+        m->u0[i] = u[i] < l0[i] ? l0[i] : (u[i] > h0[i] ? h0[i] : u[i]);
+    }
     double t2 = now_ms();
     m->info[0] = status; m->info[1] = iter; m->info[2] = t1 - t0; m->info[3] = t2 - t1;
+    m->info[4] = finite; m->info[5] = within;
     return status;
 }
 """
@@ -253,7 +290,8 @@ class DirectRti:
     the dynamics ``x_{k+1} = A_k x_k + B_k u_k + b_k`` (``A_0`` folded into ``b_0``) and the
     halved gradient in HPIPM's stage order. ``R``, ``Qs``, ``P``: the halved Hessian blocks.
     Buffers (numpy, bound once): ``p``, ``wprev`` in; ``lbz``, ``ubz`` the QP's bounds (z order);
-    ``wout`` the solution, ``info`` = [status, iterations, data ms, HPIPM ms]. ``state_box``:
+    ``wout`` the solution, ``info`` = [status, iterations, data ms, HPIPM ms, wout finite, u_0
+    within its bounds]; the rate bound's buffers as :meth:`__call__` says. ``state_box``:
     the indices of the states boxed at nodes 1..N (default all twelve, as CasADi).
     """
 
@@ -283,8 +321,14 @@ class DirectRti:
         self.p = np.zeros(data.nnz_in(1))
         self.wprev = np.zeros(nw)
         self.wout = np.zeros(nw)
-        self.info = np.zeros(4)
+        self.info = np.zeros(6)
         self.lbz, self.ubz = lbz, ubz
+        # the rate bound in C (rti_solve's rate): the caller keeps ulo, uhi, reach and tol
+        # current; node k's bounds come back in stage_lo / stage_hi, the clipped u_0 in u0
+        self.ulo, self.uhi, self.tol = np.zeros(nu), np.zeros(nu), np.zeros(nu)
+        self.reach = np.zeros(N * nu)
+        self.stage_lo, self.stage_hi = np.zeros(N * nu), np.zeros(N * nu)
+        self.u0 = np.zeros(nu)
         # the Hessian blocks must outlive the call only during create (HPIPM copies them)
         blocks = [np.asfortranarray(np.asarray(a, dtype=float)) for a in (R, Qs, P)]
         ptr = ctypes.c_void_p
@@ -293,24 +337,31 @@ class DirectRti:
             np.asarray(state_box, dtype=np.intc)
         lib.rti_create.argtypes = [ctypes.c_int, ctypes.c_int, ptr, ptr, ptr, ctypes.c_int,
                                    ctypes.c_double, ctypes.c_int, ctypes.c_int, ptr,
-                                   ptr, ptr, ptr, ptr, ptr, ptr]
+                                   ptr, ptr, ptr, ptr, ptr, ptr, ctypes.c_int,
+                                   ptr, ptr, ptr, ptr, ptr, ptr, ptr]
         self._mem = lib.rti_create(N, nu, *(b.ctypes.data for b in blocks), iter_max, mu0,
                                    warm_start, idx.size, idx.ctypes.data, self.p.ctypes.data,
                                    self.wprev.ctypes.data,
                                    lbz.ctypes.data, ubz.ctypes.data, self.wout.ctypes.data,
-                                   self.info.ctypes.data)
+                                   self.info.ctypes.data, self.p.size,
+                                   *(a.ctypes.data for a in (self.ulo, self.uhi, self.reach,
+                                                             self.tol, self.stage_lo,
+                                                             self.stage_hi, self.u0)))
         if not self._mem:
             raise MemoryError("the direct HPIPM solver could not allocate its workspace")
         lib.rti_solve.restype = ctypes.c_int
-        lib.rti_solve.argtypes = [ptr, ctypes.c_int]
+        lib.rti_solve.argtypes = [ptr, ctypes.c_int, ctypes.c_int]
         lib.rti_free.argtypes = [ptr]
         self._solve = lib.rti_solve
         self._free = lib.rti_free
 
-    def __call__(self, shift: int) -> int:
+    def __call__(self, shift: int, rate: bool = False) -> int:
         """One QP from ``wprev`` shifted by ``shift`` intervals (negative: ``wprev`` as it is);
-        the solution in ``wout``; HPIPM's status (0 = solved)."""
-        return self._solve(self._mem, shift)
+        the solution in ``wout``, its u_0 clipped in ``u0``; HPIPM's status (0 = solved), or -2
+        when ``p`` is not finite. ``rate``: the inputs' bounds from ``ulo``, ``uhi`` and
+        ``reach`` around ``p``'s last input (into ``stage_lo`` / ``stage_hi``), else ``lbz`` /
+        ``ubz``'s."""
+        return self._solve(self._mem, shift, rate)
 
     def __del__(self) -> None:
         mem = getattr(self, "_mem", None)

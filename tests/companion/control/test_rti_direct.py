@@ -150,3 +150,62 @@ def test_the_ahead_of_time_build_leaves_nothing_for_the_controller_to_compile(tm
     c = TrackingController(load_vehicle(), load_controller_config(preset="thrusters"),
                            load_trajectory("sine"), use_l1=True)
     assert c.nmpc.backend.direct is not None and c._prep is not None
+
+
+def _thrusters_after(solves):
+    """A thrusters controller (thrust-rate bound on) after ``solves`` NMPC solves on the sine,
+    and the time of its next solve (a whole interval after the stored plan)."""
+    cfg = _config("thrusters")
+    veh, traj = load_vehicle(), load_trajectory("sine")
+    c = TrackingController(veh, cfg, traj, use_l1=False)
+    F = rk4(veh, cfg.control_dt)
+    x = np.concatenate([traj.eta0, np.zeros(6)])
+    ticks = solves * cfg.nmpc_every
+    for k in range(ticks):
+        r = c.step(k * cfg.control_dt, x)
+        x = np.array(F(x, r.tau, np.zeros(3))).ravel()
+    t = ticks * cfg.control_dt
+    assert c.nmpc._rate is not None and c.nmpc._whole_shift(t) == 1
+    return c, x, t
+
+
+def test_the_rate_bound_formed_in_c_is_the_python_rule():
+    c, x, t = _thrusters_after(5)
+    n, d = c.nmpc, c.nmpc.backend.direct
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        u_prev = rng.uniform(n._u_lo * 1.2, n._u_hi * 1.2)   # some beyond the bounds
+        d.p[-n.nu:] = u_prev
+        d.wprev[:] = n._w
+        assert d(1, True) == 0
+        lo = np.minimum(np.maximum(n._u_lo, u_prev - n._reach_dt), n._u_hi)
+        hi = np.maximum(np.minimum(n._u_hi, u_prev + n._reach_dt), n._u_lo)
+        assert np.array_equal(d.stage_lo.reshape(lo.shape), lo)
+        assert np.array_equal(d.stage_hi.reshape(hi.shape), hi)
+        u = d.wout[12 * (n.ocp.N + 1): 12 * (n.ocp.N + 1) + n.nu]
+        assert np.all(u >= lo[0] - n._tol) and np.all(u <= hi[0] + n._tol)
+        assert np.array_equal(d.u0, np.minimum(np.maximum(u, lo[0]), hi[0]))
+        assert d.info[4] == 1.0 and d.info[5] == 1.0
+
+
+def test_a_non_finite_parameter_is_refused_in_c_without_a_solve():
+    c, x, t = _thrusters_after(3)
+    n, d = c.nmpc, c.nmpc.backend.direct
+    w_before = n._w.copy()
+    p = d.p.copy()
+    p[40] = np.nan
+    r = n.solve_params(t, p)
+    assert (r.ok, r.status) == (False, "non-finite input") and d.info[0] == -2
+    assert np.array_equal(n._w, w_before)          # the stored plan is kept for the next tick
+
+
+def test_a_first_input_the_c_check_finds_outside_its_bounds_is_not_ok():
+    c, x, t = _thrusters_after(3)
+    n, d = c.nmpc, c.nmpc.backend.direct
+    p = d.p.copy()
+    tau_prev = n.tau_prev.copy()
+    d.tol[:] = -1e3        # no input can lie 1000 N inside its bounds
+    r = n.solve_params(t, p)
+    assert not r.ok and d.info[5] == 0.0 and np.array_equal(n.tau_prev, tau_prev)
+    n._set_tol()           # the NMPC's own tolerance back into the C call
+    assert n.solve_params(t, p).ok

@@ -54,7 +54,17 @@ runs of 504, dead motor named for another of 336 each):
 - the forces' lag behind the probe within -45..160 deg to tell the pairs apart: 41 / 39
   feasible, motor 1 taken for 4 in 52 / 61 runs;
 - the start's slow transient fitted too (``t``, ``t^2``): it took part of the probe with it over
-  so short a window (three runs: named at 3.75 s or never, against 1.45 s without).
+  so short a window (three runs: named at 3.75 s or never, against 1.45 s without);
+- telling a candidate from its twin by probing it alone at its column's frequency (1.25-2 s
+  more, named when its force response held at least 0.6 of the pair's): 42 / 29 feasible,
+  a dead 1 taken for 4 in 22 / 20 runs and a dead 5 for 8 in 27 / 22 (6 / 4 and 6 / 6 with the
+  lock-in alone). A thruster probed alone is a real wrench on a working vehicle, and the model's
+  error on the motion it gives showed as a response as large as a dead thruster's (over the
+  campaign's seeds 0-13 the ratio had a median 0.49 / 0.83 with motor 1 / 5 dead, 0.54 / 1.0
+  with the candidate working);
+- ``gain_min`` 0.3: 27 / 21 feasible, 56 / 56 all, named for another 17 / 15, a healthy motor
+  named in intact runs 40 / 35 (within the seeds' spread of the defaults'); with the check 4 s
+  long as well: 26 / 22, 54 / 60, 22 / 21, 41 / 44.
 
 Measured with the defaults (``rov-bench campaign``, full.yaml, against the watch alone): feasible
 runs failed NMPC 27 -> 29 and L1 + NMPC 21 -> 21 of 404, all runs 74 -> 59 and 69 -> 59 of 504;

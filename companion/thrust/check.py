@@ -26,8 +26,9 @@ The lock-in. Over the last ``window_s`` the evidence ``y`` (what the watch reads
 ``sigma_hat``, or with NMPC alone the filter's disturbance estimate) is fitted, for each
 column ``g``, by least squares on a constant and on ``S = s sin(w_g t)``, ``C = s cos(w_g t)``
 (the probe at any phase: the link's delay and the estimate's lag shift it). The in-band part
-``Y_g = a_S S + a_C C`` (6-D in time) is the response to the probe. For each thruster ``j`` of
-column ``g``, with the weighted inner product of :mod:`companion.thrust.health`:
+``Y_g = a_S S + a_C C`` (6-D in time) is the response to the probe, its moments' part turned
+back by the column's ``moment_phase_deg`` (below, "The moments' phase"). For each thruster
+``j`` of column ``g``, with the weighted inner product of :mod:`companion.thrust.health`:
 
 - ``gain_j = |<b_j, (a_S, a_C)>| / (<b_j, b_j> A |V_jg|)``, the fraction of its probe missing
   (1: dead);
@@ -42,9 +43,22 @@ or as soon as a thruster is named (by it or by the watch, which keeps running).
 Its limit: the probe moves all four thrusters of a column with one sine, so two thrusters
 whose columns differ only in the sign of the force against the moments (the Heavy's diagonal
 pairs: 1 and 4, 5 and 8; 2 and 3, 6 and 7) are told apart only by the moments' phase against
-the forces', and the filter's moment estimate lags its force estimate by up to a quarter
-period here. The lag of the forces behind the probe was no help: over 42 campaign runs with
+the forces'. The lag of the forces behind the probe was no help: over 42 campaign runs with
 motor 1 dead it was spread over the whole circle (the link's delay, the filter's response).
+
+The moments' phase. The estimate's moment response is not in phase with its force response:
+over the campaign's seeds 0-13 (212 runs with motor 1 or 5 dead, the fit at 1.5 s) the dead
+thruster's moment response led its force response by a median 38-46 deg on the horizontal
+column (0.7 Hz; interquartile about 10-80 deg) and 11-16 deg on the vertical one (1.1 Hz;
+about -40..35 deg). Projected as they are, a lead beyond 90 deg names the twin. So before the
+projection the moments' response of a column is turned back by ``moment_phase_deg`` (its
+horizontal, vertical entry, chosen by the column's thrusters' force): 40 and 0 deg. On the
+full campaign, against the lock-in without it: feasible runs failed NMPC 29 -> 27 and
+L1 + NMPC 21 -> 19 of 404, all runs 59 -> 57 and 59 -> 56 of 504; the dead motor named right
+249 -> 258 and 223 -> 233 of 336, named for another 15 -> 14 and 13 -> 8; a healthy motor
+named in intact runs 36 -> 27 and 32 -> 28 of 168. On the seeds the phase was not measured on
+(14-41) alone: feasible 21 -> 19 and 12 -> 11 of 274, named for another 9 -> 10 and 10 -> 6,
+intact namings 25 -> 19 and 21 -> 18.
 
 Tried and not kept (full campaign, 1008 runs; feasible failures NMPC / L1 + NMPC of 404, all
 runs of 504, dead motor named for another of 336 each):
@@ -66,7 +80,7 @@ runs of 504, dead motor named for another of 336 each):
   named in intact runs 40 / 35 (within the seeds' spread of the defaults'); with the check 4 s
   long as well: 26 / 22, 54 / 60, 22 / 21, 41 / 44.
 
-Measured with the defaults (``rov-bench campaign``, full.yaml, against the watch alone): feasible
+Measured before the moments' phase (``rov-bench campaign``, full.yaml, against the watch alone): feasible
 runs failed NMPC 27 -> 29 and L1 + NMPC 21 -> 21 of 404, all runs 74 -> 59 and 69 -> 59 of 504;
 the dead motor named right NMPC 226 -> 249 and L1 + NMPC 177 -> 223 of 336 (motor 1: 112 -> 125
 and 118 -> 128; motor 5: 114 -> 124 and 59 -> 95), at a median of 2.2-2.45 s (was 2.6-3.45 s);
@@ -92,7 +106,9 @@ __all__ = ["CheckConfig", "ThrusterCheck"]
 class CheckConfig:
     """Tuning of :class:`ThrusterCheck` (module doc): times in s, forces in N, frequencies in Hz.
     ``duration_s`` and ``amplitude_n`` are companion.yaml's ``engage.thruster_check_s`` and
-    ``engage.thruster_check_n``."""
+    ``engage.thruster_check_n``. ``moment_phase_deg``: the lead of the estimate's moment
+    response over its force response, (horizontal, vertical) column (module doc, "The moments'
+    phase")."""
 
     duration_s: float = 3.0
     amplitude_n: float = 10.0
@@ -105,6 +121,7 @@ class CheckConfig:
     gain_max: float = 1.7
     explained_min: float = 1.5
     torque_scale_m: float = 0.2
+    moment_phase_deg: tuple[float, ...] = (40.0, 0.0)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and 0.0 <= self.duration_s <= 60.0):
@@ -113,6 +130,10 @@ class CheckConfig:
             raise ValueError(f"thruster check amplitude {self.amplitude_n!r} N: must be in (0, 50]")
         if not self.hz or any(not (0.0 < h < 10.0) for h in self.hz):
             raise ValueError(f"thruster check frequencies {self.hz!r} Hz: each in (0, 10)")
+        if len(self.moment_phase_deg) != 2 or any(not (math.isfinite(p) and abs(p) <= 180.0)
+                                                 for p in self.moment_phase_deg):
+            raise ValueError(f"thruster check moment phase {self.moment_phase_deg!r} deg: "
+                             "(horizontal, vertical), each in [-180, 180]")
 
 
 class ThrusterCheck:
@@ -147,6 +168,12 @@ class ThrusterCheck:
                 bb = float(self.B[:, j] @ bw)
                 if bb > 1e-12:
                     members.append((int(j), bw, bb))
+        # per column, by its thrusters' force: (horizontal, vertical) of moment_phase_deg
+        self._phase = []
+        for g in range(self.V.shape[1]):
+            cols = self.B[:3, np.abs(self.V[:, g]) > 0.5]
+            vertical = float(np.abs(cols[2]).sum()) > float(np.abs(cols[:2]).sum())
+            self._phase.append(math.radians(c.moment_phase_deg[1 if vertical else 0]))
         self._nw = max(4, int(round(c.window_s / self.period)))
         self._nconfirm = max(1, int(round(c.confirm_s / self.period)))
         self._t0: float | None = None
@@ -223,6 +250,11 @@ class ThrusterCheck:
             X = np.column_stack([np.ones_like(tt), S, C])
             coef, *_ = np.linalg.lstsq(X, Y, rcond=None)
             resp = coef[1:]                              # (2, 6): the in-band response
+            ph = self._phase[g]
+            if ph != 0.0:      # the moments' response turned back onto the forces' phase
+                z = (resp[0, 3:] + 1j * resp[1, 3:]) * complex(math.cos(ph), -math.sin(ph))
+                resp = resp.copy()
+                resp[0, 3:], resp[1, 3:] = z.real, z.imag
             band = X[:, 1:] @ resp                       # (k, 6)
             total = float(np.einsum("ki,ki,i->", band, band, w))
             if total <= 0.0:

@@ -6,8 +6,9 @@
 # Flown through the companion's allocation at the vehicle file's 16 V (battery_v), the thruster
 # watch re-planning, the service's round trip; each row says whether the run was feasible (the
 # truth vehicle's wrench within its working thrusters' T200 bounds).
-# Measured (issue 22, 2 workers, 294 s, quiet, with the engage check): 118/1008 failed (NMPC 59, L1 +
-# NMPC 59), 50/808 of the feasible ones (NMPC 29, 92.8 % pass; L1 + NMPC 21, 94.8 %); without the
+# Measured (issue 22, 2 workers, 544 s on a slow hour, the engage check with its moments' phase):
+# 113/1008 failed (NMPC 57, L1 + NMPC 56), 46/808 of the feasible ones (NMPC 27, 93.3 % pass;
+# L1 + NMPC 19, 95.3 %); the check without the phase 118 (59 / 59) and 50 (29 / 21); without the
 # check 143 (74 / 69) and 48 (27 / 21). Before (the +-50 box, B diag(alive) B+ tau, the one-sample
 # L1 on the look-ahead state, the tight filter tuning): 690/1008 (64 % / 73 %).
 name: full

@@ -20,14 +20,18 @@ def alloc():
     return Allocator(load_thrusters())
 
 
-def _fly_check(alloc, dead, delay_s=0.0, drift=True, seed=0, noise=0.5, seconds=3.0, failed=()):
+def _fly_check(alloc, dead, delay_s=0.0, drift=True, seed=0, noise=0.5, seconds=3.0, failed=(),
+               moment_lead_s=0.0, config=None):
     """The check's probe on top of a varying plan, and an evidence that misses the dead motor's
     share of it ``delay_s`` late (plus a slow drift and noise, as the start's transient and the
-    sensors give). Returns (check, the motor it named or None, when, the probes)."""
+    sensors give); its forces ``moment_lead_s`` later still than its moments (the estimate's
+    moment response leading its force response). Returns (check, the motor it named or None,
+    when, the probes)."""
     rng = np.random.default_rng(seed)
-    chk = ThrusterCheck(alloc.B, PERIOD, failed=failed)
+    chk = ThrusterCheck(alloc.B, PERIOD, config, failed=failed)
     chk.start(0.0)
     lag = int(round(delay_s / PERIOD))
+    lead = int(round(moment_lead_s / PERIOD))
     missing, probes = [], []
     for k in range(int(round(seconds / PERIOD))):
         t = k * PERIOD
@@ -36,7 +40,8 @@ def _fly_check(alloc, dead, delay_s=0.0, drift=True, seed=0, noise=0.5, seconds=
         probes.append(fp - f)
         miss = np.zeros(6) if dead is None else alloc.B[:, dead - 1] * fp[dead - 1]
         missing.append(miss)
-        seen = missing[k - lag] if k >= lag else np.zeros(6)
+        seen = missing[k - lag].copy() if k >= lag else np.zeros(6)
+        seen[:3] = missing[k - lag - lead][:3] if k >= lag + lead else 0.0
         slow = np.array([8.0, -5.0, 3.0, 0.5, -0.3, 0.4]) * math.sin(0.4 * t) if drift else 0.0
         y = -seen + slow + noise * rng.standard_normal(6)
         found = chk.judge(t, y)
@@ -103,6 +108,8 @@ def test_bad_check_settings_are_one_line_errors():
         CheckConfig(duration_s=-1.0)
     with pytest.raises(ValueError, match="amplitude"):
         CheckConfig(amplitude_n=0.0)
+    with pytest.raises(ValueError, match="moment phase"):
+        CheckConfig(moment_phase_deg=(40.0,))
     for field, value in (("thruster_check_s", 100), ("thruster_check_n", 0), ("thruster_check_n", "x")):
         with pytest.raises(ConfigError, match=field) as e:
             load_companion_config(**{field: value})
@@ -176,3 +183,25 @@ def test_the_check_leaves_a_working_vehicle_where_it_would_be_without_it():
     n = min(len(pos_on), len(pos_off))
     assert np.abs(pwm_on[:n] - pwm_off[:n]).max() > 20        # the check did move the thrusters
     assert np.linalg.norm(pos_on[:n] - pos_off[:n], axis=1).max() < 0.05
+
+
+@pytest.mark.parametrize("motor", [1, 4])
+def test_a_moment_response_leading_by_over_a_quarter_period_still_names_the_right_twin(alloc, motor):
+    """The horizontal column's probe (0.7 Hz) with the estimate's moments leading its forces by
+    0.45 s (113 deg): turned back by the default 40 deg it is 73 deg, on the dead motor's side;
+    taken as it is, it is past 90 deg, on the twin's."""
+    _, found, _, _ = _fly_check(alloc, motor, moment_lead_s=0.45)
+    assert found is not None and found.motor == motor, found
+    raw = CheckConfig(moment_phase_deg=(0.0, 0.0))
+    _, found, _, _ = _fly_check(alloc, motor, moment_lead_s=0.45, config=raw)
+    assert found is None or found.motor != motor, found
+
+
+def test_the_moment_phase_goes_to_each_column_by_its_thrusters_force(alloc):
+    cfg = CheckConfig(moment_phase_deg=(40.0, -10.0))
+    both = ThrusterCheck(alloc.B, PERIOD, cfg)
+    assert np.degrees(both._phase).round(6).tolist() == [40.0, -10.0]
+    # motor 1 gone: the horizontal column has no null space, the vertical one stays
+    only_vertical = ThrusterCheck(Allocator(load_thrusters().with_failed([1])).B, PERIOD, cfg,
+                                  failed=[1])
+    assert np.degrees(only_vertical._phase).round(6).tolist() == [-10.0]

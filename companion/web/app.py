@@ -169,6 +169,7 @@ class _Client:
     def __init__(self, size: int) -> None:
         self.queue: asyncio.Queue[bytes] = asyncio.Queue(maxsize=size)
         self.dropped = False
+        self.seq = -1        # the last snapshot queued for it (each is sent once)
 
 
 class _Streams:
@@ -197,16 +198,23 @@ class _Streams:
 
     async def run(self) -> None:
         while True:
-            snap = self.link.latest()
-            if snap is not None and snap.seq != self._seq and self.clients:
-                self._seq = snap.seq
-                msg = self.message(snap)
-                for c in list(self.clients):
-                    try:
-                        c.queue.put_nowait(msg)
-                    except asyncio.QueueFull:
-                        self._drop(c, "it stopped reading: its queue is full")
+            self.push()
             await asyncio.sleep(self.period)
+
+    def push(self) -> None:
+        """Queue the latest snapshot for every client that does not have it yet."""
+        snap = self.link.latest()
+        if snap is not None and snap.seq != self._seq and self.clients:
+            self._seq = snap.seq
+            msg = self.message(snap)
+            for c in list(self.clients):
+                if c.seq == snap.seq:     # a client that opened on this one has it
+                    continue
+                c.seq = snap.seq
+                try:
+                    c.queue.put_nowait(msg)
+                except asyncio.QueueFull:
+                    self._drop(c, "it stopped reading: its queue is full")
 
     def open(self) -> _Client | None:
         if len(self.clients) >= self.max_clients:
@@ -218,6 +226,7 @@ class _Streams:
         snap = self.link.latest()
         if snap is not None:
             c.queue.put_nowait(self.message(snap))
+            c.seq = snap.seq
         return c
 
     def close(self, c: _Client) -> None:

@@ -282,6 +282,42 @@ def sse_events(url, seconds):
     return events
 
 
+def test_a_client_that_opens_on_a_snapshot_is_not_sent_it_again():
+    """The stream's open queues the latest snapshot; the next push must not queue it twice (the
+    5 Hz stream test once read seq 4, 4, 9, ...)."""
+    from companion.web.app import WebStats, _Streams
+
+    class Snap:
+        path_n = 0
+
+        def __init__(self, seq):
+            self.seq = seq
+
+        def state(self):
+            return {"seq": self.seq}
+
+        def path_tail(self, n):
+            return []
+
+    latest = [Snap(3)]
+    link = SimpleNamespace(latest=lambda: latest[0])
+    streams = _Streams(link, WebStats(), hz=10.0, max_clients=4, queue=8, send_timeout=1.0)
+    old = streams.open()
+    streams.push()                       # seq 3 went out when `old` opened
+    latest[0] = Snap(4)
+    new = streams.open()                 # opens on seq 4
+    streams.push()
+    latest[0] = Snap(5)
+    streams.push()
+
+    def seqs(c):
+        out = []
+        while not c.queue.empty():
+            out.append(json.loads(c.queue.get_nowait().split(b"data: ", 1)[1])["seq"])
+        return out
+    assert seqs(old) == [3, 4, 5] and seqs(new) == [4, 5]
+
+
 @pytest.mark.integration
 def test_the_stream_pushes_each_new_snapshot_at_5_hz_or_more(served, companion):
     server, stats = served

@@ -321,6 +321,15 @@ class CompanionProc:
         return [line.split()[0] for t, line in list(self.lines)
                 if t >= after and line.split() and line.split()[0] in SUP_MODES]
 
+    def resumed_since(self, after: float) -> bool:
+        """Whether the companion went back to ACTIVE after leaving it since ``after``: a
+        re-engage by itself. The ACTIVE lines before it first leaves do not count: a process
+        woken from SIGSTOP prints the status of the tick it was stopped in before its next tick
+        sees the stall and releases."""
+        states = self.states_since(after)
+        left = next((i for i, s in enumerate(states) if s != "ACTIVE"), len(states))
+        return "ACTIVE" in states[left:]
+
     def grep(self, text: str, after: float = -math.inf) -> list[str]:
         return [line for t, line in list(self.lines) if t >= after and text in line]
 
@@ -596,7 +605,7 @@ class Session:
         row.details["release_line"] = cause[-1] if cause else None
         restored = self.functions_restored()
         time.sleep(2.0)                 # must not re-engage by itself (bench, not a test)
-        resumed = "ACTIVE" in c.states_since(t_event + 1.0)
+        resumed = c.resumed_since(t_event)
         safe_mode = ev is not None and (ev[1] is False or ev[2] in want_modes)
         row.details.update({"functions_restored": restored, "resumed_by_itself": resumed,
                             "companion_state": c.state()})

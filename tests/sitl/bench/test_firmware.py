@@ -154,3 +154,19 @@ def test_the_uploaded_mission_on_the_real_firmware(tmp_path):
     assert told == want, told
     assert "mission changed on the vehicle" in rows["autopilot_reupload"]["note"]
     assert "NAV_LAND" in rows["autopilot_refused"]["note"]
+
+
+def test_a_companion_that_leaves_active_and_comes_back_has_resumed_by_itself():
+    """The bench's judgement of "must not re-engage by itself": the ACTIVE status a process
+    woken from SIGSTOP prints before its next tick releases is not a resume; ACTIVE after
+    RELEASING / STANDBY is."""
+    from sitl.bench.firmware.driver import CompanionProc
+
+    c = CompanionProc.__new__(CompanionProc)     # no process: the lines alone
+    stale = ["ACTIVE    armed GUIDED", "supervisor: ACTIVE -> RELEASING (companion stalled)",
+             "RELEASING armed MANUAL", "FAILSAFE  armed MANUAL", "STANDBY   armed MANUAL"]
+    c.lines = [(10.0 + 0.2 * i, line) for i, line in enumerate(["ACTIVE    armed GUIDED"] + stale)]
+    assert not c.resumed_since(10.0)
+    c.lines.append((12.0, "ACTIVE    armed GUIDED"))
+    assert c.resumed_since(10.0)
+    assert not c.resumed_since(12.5)

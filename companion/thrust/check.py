@@ -121,7 +121,7 @@ class CheckConfig:
     gain_max: float = 1.7
     explained_min: float = 1.5
     torque_scale_m: float = 0.2
-    moment_phase_deg: tuple[float, ...] = (40.0, 0.0)
+    moment_phase_deg: tuple[float, float] = (40.0, 0.0)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and 0.0 <= self.duration_s <= 60.0):
@@ -253,8 +253,7 @@ class ThrusterCheck:
             ph = self._phase[g]
             if ph != 0.0:      # the moments' response turned back onto the forces' phase
                 z = (resp[0, 3:] + 1j * resp[1, 3:]) * complex(math.cos(ph), -math.sin(ph))
-                resp = resp.copy()
-                resp[0, 3:], resp[1, 3:] = z.real, z.imag
+                resp[0, 3:], resp[1, 3:] = z.real, z.imag     # coef is this fit's own
             band = X[:, 1:] @ resp                       # (k, 6)
             total = float(np.einsum("ki,ki,i->", band, band, w))
             if total <= 0.0:

@@ -15,8 +15,9 @@ commands a probe ``n`` in the null space of the working thrusters' columns (``B 
 
     n(t) = A s(t) sum_g V[:, g] sin(2 pi h_g t)
 
-``V`` a basis of null(B) with each column scaled to max |V| = 1 (on the Heavy one column holds
-the four horizontal thrusters and one the four vertical ones), ``h_g`` one frequency per column,
+``V`` a basis of null(B) with each column scaled to max |V| = 1, built group by group
+(:func:`null_basis`: on the Heavy one column holds the four horizontal thrusters and one the
+four vertical ones), ``h_g`` one frequency per column,
 ``A`` the amplitude (N), and ``s(t)`` in [0, 1] the largest scale that keeps ``f + n`` within the
 thrust bounds (a saturated thruster: less probe or none). With every thruster working the
 vehicle gets ``B (f + n) = B f``: the plan, the L1 and the filter see nothing. With thruster
@@ -99,7 +100,7 @@ import numpy as np
 
 from companion.thrust.health import ThrusterFailure, wrench_weights
 
-__all__ = ["CheckConfig", "ThrusterCheck"]
+__all__ = ["CheckConfig", "ThrusterCheck", "null_basis"]
 
 
 @dataclass(frozen=True)
@@ -136,6 +137,78 @@ class CheckConfig:
                              "(horizontal, vertical), each in [-180, 180]")
 
 
+def _vertical(B: np.ndarray, cols: Any) -> bool:
+    """Whether thrusters ``cols`` of ``B`` push more up and down than across (their summed |force|)."""
+    f = B[:3, cols]
+    return float(np.abs(f[2]).sum()) > float(np.abs(f[:2]).sum())
+
+
+def _canonical(N: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """The basis of span(``N``)'s columns in reduced row echelon form (one pivot entry 1 per
+    column, zeros at the others' pivots): the same basis whatever rotation LAPACK returned."""
+    R = N.T.copy()
+    row = 0
+    for col in range(R.shape[1]):
+        if row == R.shape[0]:
+            break
+        piv = row + int(np.argmax(np.abs(R[row:, col])))
+        if abs(R[piv, col]) <= tol:
+            continue
+        R[[row, piv]] = R[[piv, row]]
+        R[row] /= R[row, col]
+        for r in range(R.shape[0]):
+            if r != row:
+                R[r] -= R[r, col] * R[row]
+        row += 1
+    R[np.abs(R) <= tol] = 0.0
+    return R[:row].T
+
+
+def null_basis(B: np.ndarray, alive: list[int]) -> np.ndarray:
+    """A basis (n x k) of the thrusts that give no wrench, using only the thrusters ``alive``.
+
+    ``scipy.linalg.null_space`` returns an orthonormal basis in whatever rotation the LAPACK
+    build gives (two numpy wheels gave two different ones for the same Heavy), and the check's
+    columns must each hold one group of thrusters. So the basis is built by group: first the
+    null space of the horizontal thrusters alone, then of the vertical ones (each in reduced
+    row echelon form), then whatever of the whole null space those two do not span. Each column's
+    sign makes its first thruster push forward (horizontal; sideways if it has no surge) or down
+    (vertical, NED) as the probe's sine starts. The sign is arbitrary physically, but not for a
+    single run: it decides which thrusters saturate first against the plan. Flipped, the service
+    test's dead motors (lockstep, from boot) named by the check within 6 s went from 6 of 8 (3 by
+    the watch, 5 by nobody) to 7 of 8 (6 by nobody); the campaign numbers in the module doc were
+    measured with this sign.
+    """
+    from scipy.linalg import null_space
+
+    n = B.shape[1]
+    parts: list[np.ndarray] = []
+    for want_vertical in (False, True):
+        idx = [j for j in alive if _vertical(B, [j]) == want_vertical]
+        if idx:
+            N = _canonical(null_space(B[:, idx]))
+            full = np.zeros((n, N.shape[1]))
+            full[idx] = N
+            parts.append(full)
+    V = np.concatenate(parts, axis=1) if parts else np.zeros((n, 0))
+    if alive:
+        Na = null_space(B[:, alive])
+        whole = np.zeros((n, Na.shape[1]))
+        whole[alive] = Na
+        if whole.shape[1] > V.shape[1]:     # a null space that mixes the groups: the rest of it
+            Q = np.linalg.qr(V)[0] if V.size else np.zeros((n, 0))
+            rest = whole - Q @ (Q.T @ whole)
+            u, sv, _ = np.linalg.svd(rest, full_matrices=False)
+            extra = u[:, sv > 1e-9 * max(1.0, float(sv[0]) if sv.size else 1.0)]
+            V = np.concatenate([V, _canonical(extra)], axis=1)
+    for g in range(V.shape[1]):            # the sign: the first thruster pushes forward / down
+        j = int(np.nonzero(np.abs(V[:, g]) > 0.5 * np.abs(V[:, g]).max())[0][0])
+        axis = 2 if _vertical(B, [j]) else (0 if abs(B[0, j]) > 1e-9 else 1)
+        if B[axis, j] * V[j, g] < 0.0:
+            V[:, g] = -V[:, g]
+    return V
+
+
 class ThrusterCheck:
     """The engage check of the thrusters ``B`` (6 x n) at the tick ``period`` (module doc);
     ``failed``: motors known dead (left out of the probe). :meth:`start` it at the mission's
@@ -144,19 +217,12 @@ class ThrusterCheck:
 
     def __init__(self, B: Any, period: float, config: CheckConfig | None = None,
                  failed: Iterable[int] = ()) -> None:
-        from scipy.linalg import null_space
-
         self.cfg = c = config or CheckConfig()
         self.B = np.array(B, dtype=float)
         self.n = self.B.shape[1]
         self.period = float(period)
         alive = [j for j in range(self.n) if j + 1 not in {int(m) for m in failed}]
-        V = np.zeros((self.n, 0))
-        if alive:
-            Va = null_space(self.B[:, alive])
-            V = np.zeros((self.n, Va.shape[1]))
-            V[alive] = Va
-        V = V[:, : len(c.hz)]
+        V = null_basis(self.B, alive)[:, : len(c.hz)]
         self.V = V / np.abs(V).max(axis=0) if V.size else V
         self.omega = 2.0 * math.pi * np.array(c.hz[: self.V.shape[1]], dtype=float)
         self._w = w = wrench_weights(c.torque_scale_m)
@@ -171,8 +237,7 @@ class ThrusterCheck:
         # per column, by its thrusters' force: (horizontal, vertical) of moment_phase_deg
         self._phase = []
         for g in range(self.V.shape[1]):
-            cols = self.B[:3, np.abs(self.V[:, g]) > 0.5]
-            vertical = float(np.abs(cols[2]).sum()) > float(np.abs(cols[:2]).sum())
+            vertical = _vertical(self.B, np.abs(self.V[:, g]) > 0.5)
             self._phase.append(math.radians(c.moment_phase_deg[1 if vertical else 0]))
         self._nw = max(4, int(round(c.window_s / self.period)))
         self._nconfirm = max(1, int(round(c.confirm_s / self.period)))

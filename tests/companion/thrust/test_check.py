@@ -9,7 +9,7 @@ import pytest
 from companion.config import ConfigError
 from companion.service.settings import load_companion_config
 from companion.thrust.allocation import Allocator
-from companion.thrust.check import CheckConfig, ThrusterCheck
+from companion.thrust.check import CheckConfig, ThrusterCheck, null_basis
 from companion.thrust.thrusters import load_thrusters
 
 PERIOD = 0.05
@@ -67,6 +67,35 @@ def test_the_probe_gives_no_wrench_on_a_working_vehicle_and_stays_within_the_bou
     n = chk.probe(t, np.zeros(8), alloc.lower, alloc.upper)
     f = np.where(n < 0, alloc.lower, alloc.upper)   # every thruster at the bound its probe pushes to
     assert np.abs(chk.probe(t, f, alloc.lower, alloc.upper) - f).max() == 0.0
+
+
+@pytest.mark.parametrize("failed, columns", [((), 2), ((1,), 1), ((5,), 1), ((2, 7), 0)])
+def test_the_probe_basis_is_the_same_whatever_rotation_lapack_returns(alloc, monkeypatch, failed, columns):
+    """Two numpy wheels' LAPACK gave two rotations of the Heavy's null space; the check's columns
+    must not follow them: one group of thrusters per column, each first thruster pushing
+    forward or down."""
+    import scipy.linalg
+
+    alive = [j for j in range(8) if j + 1 not in failed]
+    ref = null_basis(alloc.B, alive)
+    assert ref.shape[1] == columns
+    assert np.abs(alloc.B @ ref).max(initial=0.0) < 1e-9
+    real = scipy.linalg.null_space
+    rng = np.random.default_rng(3)
+
+    def rotated(A, *a, **k):
+        N = real(A, *a, **k)
+        Q = np.linalg.qr(rng.normal(size=(N.shape[1], N.shape[1])))[0]
+        return N @ Q
+
+    monkeypatch.setattr(scipy.linalg, "null_space", rotated)
+    for _ in range(5):
+        assert np.allclose(null_basis(alloc.B, alive), ref, atol=1e-9)
+    for g in range(ref.shape[1]):
+        members = np.nonzero(np.abs(ref[:, g]) > 1e-9)[0]
+        assert set(members) <= set(range(4)) or set(members) <= set(range(4, 8))   # one group
+        j = members[0]
+        assert (alloc.B[2, j] if j >= 4 else alloc.B[0, j]) * ref[j, g] > 0
 
 
 def test_the_probe_ends_after_its_duration_and_when_stopped(alloc):

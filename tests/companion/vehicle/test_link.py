@@ -25,7 +25,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
-from companion.vehicle.link import (PARAM_RETRY_S, PARAM_WINDOW_S, POLL_BUDGET_S, Link,  # noqa: E402
+from companion.vehicle.link import (PARAM_RETRY_S, PARAM_WINDOW_S, Link,  # noqa: E402
                                     sleep_reading)
 from companion.vehicle.output import PassthroughOutput  # noqa: E402
 from companion.vehicle.preflight import VehicleSetup  # noqa: E402
@@ -131,23 +131,25 @@ def vehicle(clock):
 
 
 # -- receiving ---------------------------------------------------------------------------------
-def test_a_flood_of_foreign_frames_is_drained_every_tick(vehicle):
-    """20 000 foreign frames a second at 20 Hz: 1000 a tick. Each poll empties the socket, within
-    the budget, and the vehicle's frame sent behind the flood comes out in the same tick."""
+def test_a_flood_of_foreign_frames_is_counted_by_header_and_never_decoded(vehicle, monkeypatch):
+    """20 000 foreign frames a second at 20 Hz: 1000 a tick. They are counted from their headers
+    and never reach pymavlink (a decode is 10-14 us a frame: 1000 of them would spend the poll's
+    budget), and the vehicle's frame sent behind the flood comes out in the same tick. The poll's
+    wall-clock budget is lifted here so that the machine's load cannot decide the outcome; that
+    the budget bounds a poll is the next test's."""
     link = vehicle.link
+    decoded = []
+    real = link._decode
+    monkeypatch.setattr(link, "_decode", lambda f: decoded.append(f) or real(f))
     flood = b"".join(frame(M.MAVLink_attitude_message(i, 0.1, 0.2, 0.3, 0, 0, 0), sysid=2)
                      for i in range(1000))
-    seconds = []
     for tick in range(20):
         vehicle.send(flood + frame(M.MAVLink_attitude_message(10_000 + tick, 0, 0, 0, 0, 0, 0)))
-        t = time.perf_counter()
-        got = link.poll()
-        seconds.append(time.perf_counter() - t)
+        got = link.poll(budget_s=math.inf)
         assert [m.time_boot_ms for m in got if m.get_type() == "ATTITUDE"] == [10_000 + tick]
         assert link.drained and link.backlog_frames == 0
         assert link.foreign == 1000 * (tick + 1)
-    # header-only counting: well inside the budget (a pymavlink decode is 10-14 us a frame)
-    assert statistics.median(seconds) < POLL_BUDGET_S
+        assert len(decoded) == tick + 1          # only the vehicle's own frame was decoded
 
 
 def test_the_budget_bounds_a_poll_and_nothing_is_lost(vehicle):

@@ -176,8 +176,9 @@ def null_basis(B: np.ndarray, alive: list[int]) -> np.ndarray:
     (vertical, NED) as the probe's sine starts. The sign is arbitrary physically, but not for a
     single run: it decides which thrusters saturate first against the plan. Flipped, the service
     test's dead motors (lockstep, from boot) named by the check within 6 s went from 6 of 8 (3 by
-    the watch, 5 by nobody) to 7 of 8 (6 by nobody); the campaign numbers in the module doc were
-    measured with this sign.
+    the watch, 5 by nobody) to 7 of 8 (6 by nobody), but the full campaign got worse: feasible
+    failures NMPC / L1 + NMPC 27 / 19 -> 24 / 23 of 404, all runs 57 / 56 -> 61 / 62 of 504, the
+    dead motor named right 258 / 233 -> 255 / 214 of 336. The module doc's numbers are this sign's.
     """
     from scipy.linalg import null_space
 

@@ -37,7 +37,7 @@ from companion.service.session import VehicleSession
 from companion.service.settings import CompanionConfig
 from companion.thrust.allocation import Allocator, thrusts_to_pwm
 from companion.thrust.check import CheckConfig, ThrusterCheck
-from companion.thrust.health import FILTER_RESPONSE_S, ThrusterHealth, replan_allocator
+from companion.thrust.health import FILTER_RESPONSE_S, ThrusterHealth, left_out, replan_allocator
 from companion.thrust.thrusters import ThrusterConfig
 from companion.vehicle.ardusub import (MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING, PWM_MAX, PWM_MIN,
                                        passthrough_function)
@@ -352,10 +352,15 @@ class Flight:
         setup = self.session.setup
         assert setup is not None
         # at the voltage and with the failures the allocation already has
-        self.allocator = replan_allocator(self.allocator.cfg, setup.motor_directions, self.health.failed)
+        out = left_out(self.allocator.B, self.health.failed,
+                       twins_of=[f.motor for f in self.health.failures if f.by_check])
+        if out - self.health.failed - set(self.allocator.cfg.failed):
+            log.warning("thrusters %s left out of the plan with %d: a diagonal pair, either may be the "
+                        "dead one", sorted(out - self.health.failed), motor)
+        self.allocator = replan_allocator(self.allocator.cfg, setup.motor_directions, out)
         set_failed = getattr(self.controller, "set_failed", None)
         if callable(set_failed):
-            set_failed(sorted(self.health.failed))
+            set_failed(sorted(out))
         if self.telemetry is not None and hasattr(self.telemetry, "log_event"):
             self.telemetry.log_event(failure.message())
 

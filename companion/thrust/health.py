@@ -100,7 +100,7 @@ from companion.thrust.allocation import Allocator
 from companion.thrust.thrusters import ThrusterConfig
 
 __all__ = ["FILTER_RESPONSE_S", "HealthConfig", "ThrusterFailure", "ThrusterHealth", "column_fits",
-           "replan_allocator"]
+           "diagonal_twin", "left_out", "replan_allocator"]
 
 log = logging.getLogger(__name__)
 
@@ -343,6 +343,53 @@ class ThrusterHealth:
         self._f.clear()
         log.warning("%s", failure.message())
         return failure.motor
+
+
+def diagonal_twin(B: Any, motor: int, tol: float = 0.05) -> int | None:
+    """The vertical thruster whose column has ``motor``'s force and the opposite moments (on the
+    Heavy 5 and 8, 6 and 7: the diagonal pairs), if ``motor`` is vertical and has one; else None.
+
+    The engage check and the watch tell such twins apart only by the phase of the estimate's
+    moments against its forces (:mod:`companion.thrust.check`), and name the wrong one of the
+    pair now and then."""
+    B = np.asarray(B, dtype=float)
+    j = int(motor) - 1
+    bj = B[:, j]
+    if not abs(bj[2]) > float(np.abs(bj[:2]).sum()) or float(np.abs(bj[3:]).max()) <= tol:
+        return None
+    for k in range(B.shape[1]):
+        for sign in (1.0, -1.0):        # a column of the other sign: the same line of thrust
+            bk = sign * B[:, k]
+            if k != j and float(np.abs(bk[:3] - bj[:3]).max()) < tol \
+                    and float(np.abs(bk[3:] + bj[3:]).max()) < tol:
+                return k + 1
+    return None
+
+
+def left_out(B: Any, failed: Iterable[int], twins_of: Iterable[int] = ()) -> set[int]:
+    """The motors the plan leaves out: those named ``failed`` and the diagonal twin
+    (:func:`diagonal_twin`) of each vertical one in ``twins_of``, the motors named by the engage
+    check.
+
+    Why. The check's probe gives both of a vertical pair the same sine, so it tells them apart
+    only by the moments' phase, and now and then names the wrong one: the plan then counts on the
+    dead one and leaves the working one idle. With both out, the other diagonal pair still gives
+    pure heave (two thrusters of equal thrust: no roll or pitch moment), so the plan is right
+    whichever of the pair is dead. The cost is roll and pitch trim, which the pair left couples
+    (one thrust difference makes both) and the vehicle's righting moments give back: in lockstep,
+    a motor 5 that the watch named in mid-flight gave 0.16 m of mean error with 8 left out too,
+    against 0.013 m with all eight and under 0.03 m with only 5 out. So a motor the watch names
+    (by its commanded thrust over time, where the twins differ) keeps its twin in the plan. A
+    horizontal pair cannot stand in for the lost one this way: the Heavy's other diagonal pair
+    cannot surge without swaying. On the full campaign (1008 runs, against naming one): feasible
+    failures NMPC 27 -> 24 and L1 + NMPC 19 -> 18 of 404, all runs 57 -> 54 and 56 -> 51 of 504;
+    leaving the twin out after the watch's namings too gave 24 / 19 and 54 / 55."""
+    out = {int(m) for m in failed}
+    for m in sorted({int(m) for m in twins_of}):
+        twin = diagonal_twin(B, m)
+        if twin is not None:
+            out.add(twin)
+    return out
 
 
 def replan_allocator(thrusters: ThrusterConfig, directions: Sequence[int],

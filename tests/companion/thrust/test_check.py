@@ -180,7 +180,8 @@ def test_the_service_names_a_motor_dead_before_engage_within_two_seconds(motor):
     """Judged at the vehicle: rov-sitl's motor is dead from boot; the engage check names it
     within 2 s of the mission's start (motor 3: the watch, at 0.95 s, before the check's window is
     full), the companion re-plans on the seven and keeps flying, and every output the vehicle
-    reports stays within ArduSub's PWM range. Motors 4 and 5 are left out: here the check's fit
+    reports stays within ArduSub's PWM range (a vertical one's diagonal twin left out of the plan
+    as well). Motors 4 and 5 are left out: here the check's fit
     explains 0.56-0.65 of the response along 4 (below r2_min), and 5 is the next test's."""
     from companion.safety.supervisor import Mode
     from companion.vehicle.ardusub import PWM_MAX, PWM_MIN
@@ -188,7 +189,8 @@ def test_the_service_names_a_motor_dead_before_engage_within_two_seconds(motor):
     _, pwm, _, named, modes, comp = _service_flight((motor, 0.0))
     assert named and named[0][0] == motor and named[0][2] <= 2.0, named
     assert modes == {Mode.ACTIVE}
-    assert comp.allocator.cfg.failed == frozenset({motor})
+    # a vertical motor takes its diagonal twin out of the plan too (health.left_out)
+    assert comp.allocator.cfg.failed == frozenset({motor} | ({13 - motor} if motor >= 5 else set()))
     assert comp.counters.solver_failures == 0
     assert pwm.min() >= PWM_MIN and pwm.max() <= PWM_MAX
 

@@ -323,6 +323,39 @@ def _lockstep(motor=None, T=0.0, seconds=35.0):
         return np.array(f.times[n0:]), err, named, {r.mode for r in reps}, comp
 
 
+def test_a_vertical_motor_has_its_diagonal_twin_and_a_horizontal_one_none():
+    from companion.thrust.health import diagonal_twin, left_out
+
+    B = Allocator(load_thrusters()).B
+    assert [diagonal_twin(B, m) for m in range(1, 9)] == [None, None, None, None, 8, 7, 6, 5]
+    flipped = B.copy()
+    flipped[:, 7] *= -1                        # the same line of thrust, counted the other way
+    assert diagonal_twin(flipped, 5) == 8
+    assert left_out(B, [5], twins_of=[5]) == {5, 8} and left_out(B, [5]) == {5}
+    assert left_out(B, [1], twins_of=[1]) == {1} and left_out(B, [1, 7], twins_of=[1, 7]) == {1, 6, 7}
+
+
+def test_the_diagonal_pair_left_gives_pure_heave_within_its_two_thrusters():
+    """With 5 and 8 out, 6 and 7 at equal thrust give heave with no roll or pitch moment: the
+    allocation reaches a pure heave command of up to twice one thruster's thrust, exactly."""
+    from companion.thrust.health import left_out
+
+    from companion.thrust.allocation import thrust_bounds
+
+    th = load_thrusters()
+    full = Allocator(th)
+    pair_cfg = th.with_failed(sorted(left_out(full.B, [5], twins_of=[5])))
+    pair = Allocator(pair_cfg)
+    lo, hi = thrust_bounds(pair_cfg)
+    for fz in (0.95 * 2 * lo[5], 0.95 * 2 * hi[5]):      # B's heave row is +1 per vertical thruster
+        tau = np.array([0.0, 0.0, fz, 0.0, 0.0, 0.0])
+        f = pair.thrusts(tau)
+        assert f[4] == 0.0 and f[7] == 0.0
+        assert np.allclose(pair.B @ f, tau, atol=1e-6)
+        assert np.isclose(f[5], f[6])
+    assert not np.allclose(pair.B @ pair.thrusts([0, 0, 2.1 * hi[5], 0, 0, 0]), [0, 0, 2.1 * hi[5], 0, 0, 0])
+
+
 @pytest.fixture(scope="module")
 def lockstep_eight():
     return _lockstep()
@@ -340,7 +373,7 @@ def test_lockstep_dead_thruster_named_and_flown_around(motor, lockstep_eight):
     assert [m for m, _ in named] == [motor] and 0 < named[0][1] - T <= 2.0, named
     assert modes == {Mode.ACTIVE}                              # no release
     assert comp.counters.solver_failures == 0
-    assert comp.allocator.cfg.failed == frozenset({motor})
+    assert comp.allocator.cfg.failed == frozenset({motor})     # named by the watch: its twin stays
     after, eight = e[t >= named[0][1]].mean(), e8[t8 >= named[0][1]].mean()
     assert after <= 2.0 * eight, (after, eight)
 

@@ -55,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.model import Rzyx, Tzyx, Vehicle, mass_matrix
+from companion.model import Rzyx, Vehicle, mass_matrix
 from companion.estimation.vclock import VehicleClock
 
 __all__ = [
@@ -177,14 +177,20 @@ class StateLimits:
         return cls(**kw)
 
 
-@dataclass
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(slots=True)
 class _Item:
+    """One sample along a track. Plain float triples, not arrays: a sample is judged in a few
+    dozen scalar operations, which numpy would spend a microsecond each on (50 Hz of each
+    source, every tick)."""
     t: float            # vehicle time, s
-    q: np.ndarray       # position or Euler angles (as reported)
-    qu: np.ndarray      # the same, unwrapped along the track
-    wq: np.ndarray      # d q / dt: NED velocity or Euler rates
-    w: np.ndarray       # NED velocity or body rates
-    cum: np.ndarray     # trapezoid integral of wq along the track
+    q: Vec3             # position or Euler angles (as reported)
+    qu: Vec3            # the same, unwrapped along the track
+    wq: Vec3            # d q / dt: NED velocity or Euler rates
+    w: Vec3             # NED velocity or body rates
+    cum: Vec3           # trapezoid integral of wq along the track
 
 
 _FIX_ROWS = [0, 1, 3, 4, 5]     # LOCAL_POSITION_NED x, y, vx, vy, vz: what a DVL fix gives
@@ -194,11 +200,11 @@ _FIX_ROWS = [0, 1, 3, 4, 5]     # LOCAL_POSITION_NED x, y, vx, vy, vz: what a DV
 HELD_AT_REST_M_S = 0.01
 
 
-def held_fix(prev: np.ndarray, z: np.ndarray) -> bool:
+def held_fix(prev: Any, z: Any) -> bool:
     """``z`` repeats the DVL fix of ``prev`` (x, y and the velocity bit-identical; only z, the
     pressure sensor, may be new): ArduSub holding the last fix between fixes, or through a
-    dropout of the DVL's bottom lock."""
-    return bool(np.array_equal(prev[_FIX_ROWS], z[_FIX_ROWS]))
+    dropout of the DVL's bottom lock. Six-long sequences (arrays or tuples); NaN repeats nothing."""
+    return all(prev[i] == z[i] for i in _FIX_ROWS)
 
 
 class _Track:
@@ -263,8 +269,15 @@ class _Source:
         self.reboot_seen, self.reboot_last, self.ahead_run = 0, -1, 0
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
+def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _euler_rates(phi: float, theta: float, p: float, q: float, r: float) -> Vec3:
+    """``T(phi, theta) (p, q, r)``, eq. (5) (:func:`companion.model.Tzyx`), in scalars."""
+    sphi, cphi = math.sin(phi), math.cos(phi)
+    cth, tth = math.cos(theta), math.tan(theta)
+    return (p + sphi * tth * q + cphi * tth * r, cphi * q - sphi * r, sphi / cth * q + cphi / cth * r)
 
 
 @dataclass
@@ -350,16 +363,20 @@ class TelemetryGates:
             return True
         return self._reject(src, f"{name} timestamp in the future")
 
-    def _item(self, src: _Source, t: float, q: np.ndarray, wq: np.ndarray, w: np.ndarray,
-              track: _Track) -> _Item:
+    def _item(self, src: _Source, t: float, q: Vec3, wq: Vec3, w: Vec3, track: _Track) -> _Item:
         """The sample as the next element of ``track`` (unwrapped angle, rate integral)."""
         if not len(track):
-            return _Item(t, q, q.copy(), wq, w, np.zeros(3))
+            return _Item(t, q, q, wq, w, (0.0, 0.0, 0.0))
         last = track.last
-        dq = q - last.q
+        lq, lu, lw, lc = last.q, last.qu, last.wq, last.cum
         if src is self.att:
-            dq = _wrap(dq)
-        return _Item(t, q, last.qu + dq, wq, w, last.cum + 0.5 * (last.wq + wq) * (t - last.t))
+            qu = (lu[0] + _wrap(q[0] - lq[0]), lu[1] + _wrap(q[1] - lq[1]), lu[2] + _wrap(q[2] - lq[2]))
+        else:
+            qu = (lu[0] + (q[0] - lq[0]), lu[1] + (q[1] - lq[1]), lu[2] + (q[2] - lq[2]))
+        h = t - last.t
+        cum = (lc[0] + 0.5 * (lw[0] + wq[0]) * h, lc[1] + 0.5 * (lw[1] + wq[1]) * h,
+               lc[2] + 0.5 * (lw[2] + wq[2]) * h)
+        return _Item(t, q, qu, wq, w, cum)
 
     def _gate(self, src: _Source, track: _Track, item: _Item) -> str:
         """'' if ``item`` is physically reachable from ``track``'s last sample, else why not."""
@@ -375,23 +392,25 @@ class TelemetryGates:
             floor_q, floor_w, tol = lim.position_floor, lim.velocity_floor, lim.velocity_consistency
             euler_ok = True
         name = src.name
-        if euler_ok and (np.abs(item.qu - last.qu - last.wq * dt) > 0.5 * acc_q * dt * dt + floor_q).any():
-            return f"{name} jump"
-        if (np.abs(item.w - last.w) > acc_w * dt + floor_w).any():
+        if euler_ok:
+            bound = 0.5 * acc_q * dt * dt + floor_q
+            if any(abs(a - b - c * dt) > bound for a, b, c in zip(item.qu, last.qu, last.wq)):
+                return f"{name} jump"
+        bound = acc_w * dt + floor_w
+        if any(abs(a - b) > bound for a, b in zip(item.w, last.w)):
             return f"{name} rate jump"
         if euler_ok:
             ref = next((it for it in track.items if item.t - it.t <= lim.consistency_window), last)
             span = item.t - ref.t
             if span >= lim.consistency_min:
-                mean_rate = (item.cum - ref.cum) / span
-                mean_motion = (item.qu - ref.qu) / span
-                if float(np.linalg.norm(mean_rate - mean_motion)) > tol:
+                gap = [(c - rc) / span - (u - ru) / span
+                       for c, rc, u, ru in zip(item.cum, ref.cum, item.qu, ref.qu)]
+                if math.sqrt(gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2]) > tol:
                     return f"{name} inconsistent with its rate"
         return ""
 
     # -- samples ---------------------------------------------------------------------------
-    def _feed(self, src: _Source, now: float, boot_ms: int, q: np.ndarray, wq: np.ndarray,
-              w: np.ndarray) -> bool:
+    def _feed(self, src: _Source, now: float, boot_ms: int, q: Vec3, wq: Vec3, w: Vec3) -> bool:
         """Steps 2-4 of the module docstring and the re-seed rule; True if accepted."""
         if not self._time_ok(src, now, boot_ms, src.name):
             return False
@@ -423,7 +442,7 @@ class TelemetryGates:
             return self._accept(src, now, boot_ms, last, chain)
         return self._reject(src, why)
 
-    def _candidate(self, src: _Source, t: float, q: np.ndarray, wq: np.ndarray, w: np.ndarray) -> bool:
+    def _candidate(self, src: _Source, t: float, q: Vec3, wq: Vec3, w: Vec3) -> bool:
         """Add a gate-rejected sample to the re-seed chain (restarted when it does not follow from
         the chain's last sample); True when the chain may re-seed the source."""
         ch = src.chain
@@ -461,36 +480,41 @@ class TelemetryGates:
     def on_attitude(self, now: float, boot_ms: int, roll: float, pitch: float, yaw: float,
                     p: float, q: float, r: float) -> bool:
         """Feed one ATTITUDE message; returns whether it was accepted."""
-        vals = np.array([roll, pitch, yaw, p, q, r], dtype=float)
-        if not np.isfinite(vals).all():
+        roll, pitch, yaw, p, q, r = (float(v) for v in (roll, pitch, yaw, p, q, r))
+        if not (math.isfinite(roll) and math.isfinite(pitch) and math.isfinite(yaw)
+                and math.isfinite(p) and math.isfinite(q) and math.isfinite(r)):
             return self._reject(self.att, "attitude not finite")
-        if (np.abs(vals[:3]) > math.pi + 1e-6).any() or (np.abs(vals[3:]) > self.limits.max_rate).any():
+        top, max_rate = math.pi + 1e-6, self.limits.max_rate
+        if abs(roll) > top or abs(pitch) > top or abs(yaw) > top \
+                or abs(p) > max_rate or abs(q) > max_rate or abs(r) > max_rate:
             return self._reject(self.att, "attitude out of range")
-        ang, rates = vals[:3], vals[3:]
-        euler = Tzyx(float(ang[0]), float(ang[1])) @ rates if abs(ang[1]) < _GIMBAL else rates
-        if not self._feed(self.att, now, int(boot_ms), ang, np.asarray(euler, dtype=float), rates):
+        rates = (p, q, r)
+        euler = _euler_rates(roll, pitch, p, q, r) if abs(pitch) < _GIMBAL else rates
+        if not self._feed(self.att, now, int(boot_ms), (roll, pitch, yaw), euler, rates):
             return False
-        self.attitude = vals
+        self.attitude = np.array((roll, pitch, yaw, p, q, r))
         return True
 
     def on_position(self, now: float, boot_ms: int, x: float, y: float, z: float,
                     vx: float, vy: float, vz: float) -> bool:
         """Feed one LOCAL_POSITION_NED message; returns whether it was accepted."""
-        vals = np.array([x, y, z, vx, vy, vz], dtype=float)
-        if not np.isfinite(vals).all():
+        vals = tuple(float(v) for v in (x, y, z, vx, vy, vz))
+        if not all(math.isfinite(v) for v in vals):
             return self._reject(self.pos, "position not finite")
-        if (np.abs(vals[:3]) > self.limits.max_position).any() or \
-                np.linalg.norm(vals[3:]) > self.limits.max_speed:
+        top = self.limits.max_position
+        if abs(vals[0]) > top or abs(vals[1]) > top or abs(vals[2]) > top or \
+                math.sqrt(vals[3] * vals[3] + vals[4] * vals[4] + vals[5] * vals[5]) > self.limits.max_speed:
             return self._reject(self.pos, "position out of range")
         # a repeat of the held fix only on a clock that moves on: a step back (a reboot's first
         # samples, or a forgery of them) is judged whole, and a confirmed reboot empties the track
         if self.position is not None and len(self.pos.track) and held_fix(self.position, vals) \
                 and int(boot_ms) >= self.pos.last_boot_ms and self._anchored(self.pos, int(boot_ms) / 1000.0):
-            return self._repeat(self.pos, now, int(boot_ms), float(vals[2]))
-        if not self._feed(self.pos, now, int(boot_ms), vals[:3], vals[3:], vals[3:]):
+            return self._repeat(self.pos, now, int(boot_ms), vals[2])
+        vel = vals[3:]
+        if not self._feed(self.pos, now, int(boot_ms), vals[:3], vel, vel):
             return False
         self.pos.fix_boot_ms = int(boot_ms)
-        self.position = vals
+        self.position = np.array(vals)
         return True
 
     def _repeat(self, src: _Source, now: float, boot_ms: int, z: float) -> bool:

@@ -392,3 +392,28 @@ def test_a_fix_held_at_rest_never_ages():
         t = 10.0 + k / HZ
         assert s.on_position(OFF + t + LAT, round(t * 1000), 1.0, 2.0, 5.0, 0.0, 0.0, 0.0)
     assert s.pos.held == 20 * HZ - 1 and s.fix_age(OFF + 30.0) < 0.05
+
+
+def test_the_gates_euler_rates_are_the_models_transform():
+    """The gates turn body rates into Euler rates in scalars, for speed; eq. (5) lives in
+    companion.model.Tzyx: both must give the same rates, up to the gimbal margin."""
+    from companion.estimation.gates import _GIMBAL, _euler_rates
+    from companion.model import Tzyx
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        phi, theta = rng.uniform(-math.pi, math.pi), rng.uniform(-_GIMBAL, _GIMBAL)
+        w = rng.normal(size=3)
+        ref = np.asarray(Tzyx(phi, theta), dtype=float) @ w
+        assert np.allclose(_euler_rates(phi, theta, *w), ref, rtol=1e-12, atol=1e-12)
+
+
+def test_a_sample_given_as_numpy_scalars_or_ints_is_judged_like_floats():
+    a, b = TelemetryGates(), TelemetryGates()
+    for k in range(20):
+        ms = 1000 + 20 * k
+        assert a.on_attitude(0.02 * k, ms, 0, 0, 0, 0, 0, 0) == b.on_attitude(
+            0.02 * k, np.int64(ms), np.float32(0), np.float64(0), 0.0, 0.0, np.float32(0), 0.0)
+        assert a.on_position(0.02 * k, ms, 1, 2, 3, 0, 0, 0) == b.on_position(
+            0.02 * k, ms, np.float32(1), 2.0, np.float64(3), 0, 0, 0.0)
+    assert np.array_equal(a.state(), b.state()) and a.rejected == b.rejected == 0

@@ -354,9 +354,10 @@ class Flight:
         # at the voltage and with the failures the allocation already has
         out = left_out(self.allocator.B, self.health.failed,
                        twins_of=[f.motor for f in self.health.failures if f.by_check])
-        if out - self.health.failed - set(self.allocator.cfg.failed):
-            log.warning("thrusters %s left out of the plan with %d: a diagonal pair, either may be the "
-                        "dead one", sorted(out - self.health.failed), motor)
+        for twin in sorted(out - self.health.failed - set(self.allocator.cfg.failed)):
+            log.warning("thruster %d left out of the plan with %d: a diagonal pair, either may be the "
+                        "dead one", twin, motor)
+            self.session.link.send_statustext(MAV_SEVERITY_WARNING, f"thruster {twin} out too: {motor}'s twin")
         self.allocator = replan_allocator(self.allocator.cfg, setup.motor_directions, out)
         set_failed = getattr(self.controller, "set_failed", None)
         if callable(set_failed):

@@ -98,7 +98,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from companion.thrust.health import ThrusterFailure, wrench_weights
+from companion.thrust.health import ThrusterFailure, pushes_vertically, wrench_weights
 
 __all__ = ["CheckConfig", "ThrusterCheck", "null_basis"]
 
@@ -135,12 +135,6 @@ class CheckConfig:
                                                  for p in self.moment_phase_deg):
             raise ValueError(f"thruster check moment phase {self.moment_phase_deg!r} deg: "
                              "(horizontal, vertical), each in [-180, 180]")
-
-
-def _vertical(B: np.ndarray, cols: Any) -> bool:
-    """Whether thrusters ``cols`` of ``B`` push more up and down than across (their summed |force|)."""
-    f = B[:3, cols]
-    return float(np.abs(f[2]).sum()) > float(np.abs(f[:2]).sum())
 
 
 def _canonical(N: np.ndarray, tol: float = 1e-9) -> np.ndarray:
@@ -185,7 +179,7 @@ def null_basis(B: np.ndarray, alive: list[int]) -> np.ndarray:
     n = B.shape[1]
     parts: list[np.ndarray] = []
     for want_vertical in (False, True):
-        idx = [j for j in alive if _vertical(B, [j]) == want_vertical]
+        idx = [j for j in alive if pushes_vertically(B, [j]) == want_vertical]
         if idx:
             N = _canonical(null_space(B[:, idx]))
             full = np.zeros((n, N.shape[1]))
@@ -204,7 +198,7 @@ def null_basis(B: np.ndarray, alive: list[int]) -> np.ndarray:
             V = np.concatenate([V, _canonical(extra)], axis=1)
     for g in range(V.shape[1]):            # the sign: the first thruster pushes forward / down
         j = int(np.nonzero(np.abs(V[:, g]) > 0.5 * np.abs(V[:, g]).max())[0][0])
-        axis = 2 if _vertical(B, [j]) else (0 if abs(B[0, j]) > 1e-9 else 1)
+        axis = 2 if pushes_vertically(B, [j]) else (0 if abs(B[0, j]) > 1e-9 else 1)
         if B[axis, j] * V[j, g] < 0.0:
             V[:, g] = -V[:, g]
     return V
@@ -238,7 +232,7 @@ class ThrusterCheck:
         # per column, by its thrusters' force: (horizontal, vertical) of moment_phase_deg
         self._phase = []
         for g in range(self.V.shape[1]):
-            vertical = _vertical(self.B, np.abs(self.V[:, g]) > 0.5)
+            vertical = pushes_vertically(self.B, np.abs(self.V[:, g]) > 0.5)
             self._phase.append(math.radians(c.moment_phase_deg[1 if vertical else 0]))
         self._nw = max(4, int(round(c.window_s / self.period)))
         self._nconfirm = max(1, int(round(c.confirm_s / self.period)))

@@ -100,7 +100,7 @@ from companion.thrust.allocation import Allocator
 from companion.thrust.thrusters import ThrusterConfig
 
 __all__ = ["FILTER_RESPONSE_S", "HealthConfig", "ThrusterFailure", "ThrusterHealth", "column_fits",
-           "diagonal_twin", "left_out", "replan_allocator"]
+           "diagonal_twin", "left_out", "pushes_vertically", "replan_allocator"]
 
 log = logging.getLogger(__name__)
 
@@ -345,23 +345,30 @@ class ThrusterHealth:
         return failure.motor
 
 
+def pushes_vertically(B: Any, cols: Any) -> bool:
+    """Whether thrusters ``cols`` (indexes or a mask) of ``B`` push more up and down than across,
+    by their summed |force|: the Heavy's vertical group."""
+    f = np.asarray(B, dtype=float)[:3, cols]
+    return float(np.abs(f[2]).sum()) > float(np.abs(f[:2]).sum())
+
+
 def diagonal_twin(B: Any, motor: int, tol: float = 0.05) -> int | None:
     """The vertical thruster whose column has ``motor``'s force and the opposite moments (on the
     Heavy 5 and 8, 6 and 7: the diagonal pairs), if ``motor`` is vertical and has one; else None.
 
-    The engage check and the watch tell such twins apart only by the phase of the estimate's
-    moments against its forces (:mod:`companion.thrust.check`), and name the wrong one of the
-    pair now and then."""
+    The engage check tells such twins apart only by the phase of the estimate's moments against
+    its forces (:mod:`companion.thrust.check`), and names the wrong one of the pair now and then."""
     B = np.asarray(B, dtype=float)
     j = int(motor) - 1
     bj = B[:, j]
-    if not abs(bj[2]) > float(np.abs(bj[:2]).sum()) or float(np.abs(bj[3:]).max()) <= tol:
+    if not pushes_vertically(B, [j]) or float(np.abs(bj[3:]).max()) <= tol:
         return None
     for k in range(B.shape[1]):
+        if k == j:
+            continue
         for sign in (1.0, -1.0):        # a column of the other sign: the same line of thrust
             bk = sign * B[:, k]
-            if k != j and float(np.abs(bk[:3] - bj[:3]).max()) < tol \
-                    and float(np.abs(bk[3:] + bj[3:]).max()) < tol:
+            if float(np.abs(bk[:3] - bj[:3]).max()) < tol and float(np.abs(bk[3:] + bj[3:]).max()) < tol:
                 return k + 1
     return None
 

@@ -172,15 +172,28 @@ def _allocator(battery_v: float) -> Allocator:
     return Allocator(cfg.with_directions(cfg.motor_directions))
 
 
+class _GcsLines:
+    """The link of the campaign's :func:`_watch`: what the flight would tell the pilot's GCS
+    (STATUSTEXT severity and text, e.g. a twin left out of the plan), kept, not sent."""
+
+    def __init__(self) -> None:
+        self.lines: list[tuple[int, str]] = []
+
+    def send_statustext(self, severity: int, text: str) -> bool:
+        self.lines.append((int(severity), str(text)))
+        return True
+
+
 def _watch(battery_v: float, rate_hz: float, ctrl: TrackingController,
            kalman: KalmanEstimator | None = None) -> Flight:
     """A :class:`Flight` with only what its thruster watch reads (``_watch_thrusters``): the
     allocation and the health adopted as at preflight (``adopt``), the controller, and a
-    session whose setup has the motor directions and whose filter is the run's (a motor named
-    dead corrects its disturbance estimate). No output: the watch judges, the run acts."""
+    session whose setup has the motor directions, whose filter is the run's (a motor named
+    dead corrects its disturbance estimate) and whose link keeps the GCS lines
+    (:class:`_GcsLines`). No output: the watch judges, the run acts."""
     cfg = thrusters(battery_v)
     session = SimpleNamespace(setup=SimpleNamespace(motor_directions=cfg.motor_directions),
-                              kalman=kalman)
+                              kalman=kalman, link=_GcsLines())
     flight = Flight(dataclasses.replace(_companion(), rate_hz=rate_hz), _vehicle(), cfg, session,
                     Counters())
     flight.adopt(None, _allocator(battery_v))

@@ -418,18 +418,20 @@ class _Filter:
 
 
 class _Health:
-    """Names motor 3 (loss gain 1.2, clipped to all of its thrust) at the 40th tick."""
+    """Names ``motor`` (loss gain 1.2, clipped to all of its thrust) at the 40th tick, as the
+    engage check would (``by_check``) or as the watch does."""
 
-    def __init__(self):
+    def __init__(self, motor=3, by_check=False):
         self.calls, self.failed, self.failures = 0, set(), []
+        self.motor, self.by_check = motor, by_check
 
     def update(self, t, sigma, f_cmd, tau, response_s=0.0):
         self.calls += 1
         if self.calls < 40:
             return None
-        self.failed.add(3)
-        self.failures.append(ThrusterFailure(3, t, 0.9, 1.2, 5.0))
-        return 3
+        self.failed.add(self.motor)
+        self.failures.append(ThrusterFailure(self.motor, t, 0.9, 1.2, 5.0, by_check=self.by_check))
+        return self.motor
 
 
 def test_a_motor_named_dead_moves_its_commanded_thrust_out_of_the_filter_and_the_l1():
@@ -478,3 +480,30 @@ def test_a_motor_named_dead_moves_its_commanded_thrust_out_of_the_filter_and_the
     assert np.allclose(l1.sigma_hat, 0.0)
     tau, _ = l1.adopt(np.zeros(6))                       # no disturbance left: tau_L1 decays
     assert np.linalg.norm(tau) < np.linalg.norm(want)
+
+
+def test_the_campaign_flies_on_when_a_vertical_motor_named_by_the_check_takes_its_twin_out():
+    """The campaign's flight (sitl.campaign.sim._watch) has no vehicle link; a check naming of
+    motor 5 leaves its diagonal twin 8 out of the plan and tells the pilot's GCS so: the line
+    is kept by the campaign's link, not raised, and the controller re-plans without both."""
+    from types import SimpleNamespace
+    from companion.service.flight import Flight
+    from sitl.campaign.sim import _watch
+
+    class _Ctrl:
+        use_l1 = False
+        failed = None
+
+        def set_failed(self, motors):
+            self.failed = motors
+
+    ctrl = _Ctrl()
+    fl: Flight = _watch(16.0, 20.0, ctrl, _Filter())
+    fl.health = _Health(motor=5, by_check=True)
+    for i in range(40):
+        f = np.full(8, 2.0)
+        fl._watch_thrusters(i * PERIOD, SimpleNamespace(sigma_hat=np.zeros(6), f=f, tau=B @ f),
+                            np.zeros(6))
+    assert ctrl.failed == [5, 8]
+    assert set(fl.allocator.cfg.failed) == {5, 8}
+    assert [text for _, text in fl.session.link.lines] == ["thruster 8 out too: 5's twin"]

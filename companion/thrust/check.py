@@ -61,6 +61,20 @@ named in intact runs 36 -> 27 and 32 -> 28 of 168. On the seeds the phase was no
 (14-41) alone: feasible 21 -> 19 and 12 -> 11 of 274, named for another 9 -> 10 and 10 -> 6,
 intact namings 25 -> 19 and 21 -> 18.
 
+Vertical twins. A vertical motor and its diagonal twin (:func:`~companion.thrust.health.diagonal_twin`:
+5 and 8, 6 and 7) are judged as one candidate: their entry's ``R2`` and ``E`` are those of the
+span of both columns (the same force, opposite moments), and it is named by the one of the two
+that explains more alone; the confirmation counts ticks of the pair, whichever of the two is
+ahead. The flight leaves both out of the plan after a check naming (``health.left_out``), so
+which of the two it names changes only the message. Why: with the estimate's moments near a
+quarter period off its forces, each twin alone explains about half of the response and the lead
+flips between them from tick to tick, so neither was confirmed; with NMPC alone a dead motor 5
+went unnamed in 7 of its 15 feasible failures. On the full campaign, against judging each
+thruster alone: feasible failures NMPC 24 -> 19 and L1 + NMPC 18 -> 18 of 404, all runs 54 -> 48
+and 51 -> 47 of 504; the dead motor itself named 258 -> 266 and 233 -> 257 of 336, another (its
+twin, mostly) 14 -> 20 and 8 -> 10; a healthy motor named in intact runs 27 -> 28 and 28 -> 29 of
+168.
+
 Tried and not kept (full campaign, 1008 runs; feasible failures NMPC / L1 + NMPC of 404, all
 runs of 504, dead motor named for another of 336 each):
 
@@ -98,7 +112,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from companion.thrust.health import ThrusterFailure, pushes_vertically, wrench_weights
+from companion.thrust.health import ThrusterFailure, diagonal_twin, pushes_vertically, wrench_weights
 
 __all__ = ["CheckConfig", "ThrusterCheck", "null_basis"]
 
@@ -229,6 +243,23 @@ class ThrusterCheck:
                 bb = float(self.B[:, j] @ bw)
                 if bb > 1e-12:
                     members.append((int(j), bw, bb))
+        # per column: its vertical diagonal twins (health.diagonal_twin), judged as one candidate
+        # (module doc, "Vertical twins"): (j, k, W B_jk, (B_jk' W B_jk)^-1) for the span of both
+        self._pairs: list[list[tuple[int, int, np.ndarray, np.ndarray]]] = []
+        for members in self._members:
+            idx = {j for j, _, _ in members}
+            pairs = []
+            for j in sorted(idx):
+                twin = diagonal_twin(self.B, j + 1)
+                k = None if twin is None else twin - 1
+                if k is not None and k in idx and j < k:
+                    Bp = self.B[:, [j, k]]
+                    pairs.append((j, k, Bp * w[:, None], np.linalg.inv(Bp.T @ (Bp * w[:, None]))))
+            self._pairs.append(pairs)
+        self._key = {j + 1: j + 1 for j in range(self.n)}       # a candidate's identity
+        for pairs in self._pairs:
+            for j, k, _, _ in pairs:
+                self._key[k + 1] = j + 1
         # per column, by its thrusters' force: (horizontal, vertical) of moment_phase_deg
         self._phase = []
         for g in range(self.V.shape[1]):
@@ -289,8 +320,9 @@ class ThrusterCheck:
         if len(self._y) < self._nw:
             return None
         cand = self._fit()
-        if cand is None or cand[2] != self._candidate:
-            self._candidate, self._count = (None, 0) if cand is None else (cand[2], 1)
+        key = None if cand is None else self._key[cand[2]]
+        if cand is None or key != self._candidate:
+            self._candidate, self._count = (None, 0) if cand is None else (key, 1)
         else:
             self._count += 1
         if cand is None or self._count < self._nconfirm:
@@ -318,12 +350,20 @@ class ThrusterCheck:
             total = float(np.einsum("ki,ki,i->", band, band, w))
             if total <= 0.0:
                 continue
+            alone: dict[int, tuple[float, float, int, float]] = {}
             for j, bw, bb in self._members[g]:
                 ab = resp @ bw / bb                      # (2,): the fit along b_j
                 fit = X[:, 1:] @ ab
                 e_j = float(fit @ fit) * bb
                 gain = math.hypot(*ab) / (self.cfg.amplitude_n * abs(self.V[j, g]))
-                ranked.append((e_j / total, gain, j + 1, math.sqrt(e_j / len(tt))))
+                alone[j] = (e_j / total, gain, j + 1, math.sqrt(e_j / len(tt)))
+            for j, k, BpW, Ginv in self._pairs[g]:
+                # the span of both twins: R2 and E of the pair, named by the better of the two
+                fit = X[:, 1:] @ (resp @ BpW @ Ginv @ self.B[:, [j, k]].T)     # (k, 6)
+                e_p = float(np.einsum("ki,ki,i->", fit, fit, w))
+                best = max(alone.pop(j), alone.pop(k))
+                ranked.append((e_p / total, best[1], best[2], math.sqrt(e_p / len(tt))))
+            ranked.extend(alone.values())
         ranked.sort(reverse=True)
         self.last = ranked[:3]
         if not ranked:

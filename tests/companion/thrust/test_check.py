@@ -21,11 +21,12 @@ def alloc():
 
 
 def _fly_check(alloc, dead, delay_s=0.0, drift=True, seed=0, noise=0.5, seconds=3.0, failed=(),
-               moment_lead_s=0.0, config=None):
+               moment_lead_s=0.0, config=None, moments=1.0):
     """The check's probe on top of a varying plan, and an evidence that misses the dead motor's
     share of it ``delay_s`` late (plus a slow drift and noise, as the start's transient and the
     sensors give); its forces ``moment_lead_s`` later still than its moments (the estimate's
-    moment response leading its force response). Returns (check, the motor it named or None,
+    moment response leading its force response), its moments scaled by ``moments``. Returns
+    (check, the motor it named or None,
     when, the probes)."""
     rng = np.random.default_rng(seed)
     chk = ThrusterCheck(alloc.B, PERIOD, config, failed=failed)
@@ -42,6 +43,7 @@ def _fly_check(alloc, dead, delay_s=0.0, drift=True, seed=0, noise=0.5, seconds=
         missing.append(miss)
         seen = missing[k - lag].copy() if k >= lag else np.zeros(6)
         seen[:3] = missing[k - lag - lead][:3] if k >= lag + lead else 0.0
+        seen[3:] *= moments
         slow = np.array([8.0, -5.0, 3.0, 0.5, -0.3, 0.4]) * math.sin(0.4 * t) if drift else 0.0
         y = -seen + slow + noise * rng.standard_normal(6)
         found = chk.judge(t, y)
@@ -214,6 +216,25 @@ def test_the_check_leaves_a_working_vehicle_where_it_would_be_without_it():
     n = min(len(pos_on), len(pos_off))
     assert np.abs(pwm_on[:n] - pwm_off[:n]).max() > 20        # the check did move the thrusters
     assert np.linalg.norm(pos_on[:n] - pos_off[:n], axis=1).max() < 0.05
+
+
+@pytest.mark.parametrize("motor", [5, 6, 7, 8])
+def test_a_dead_vertical_motor_whose_moments_lag_a_quarter_period_is_named_as_one_of_its_pair(alloc, motor):
+    """With the estimate's moments 0.2 s (80 deg at the vertical column's 1.1 Hz) ahead of its
+    forces, a dead vertical motor and its diagonal twin (the same force, opposite moments) fit
+    the response about as well, and neither alone explains enough of it to be named. Judged as
+    one candidate, the span of both explains it: one of the two is named, and the flight leaves
+    both out of the plan (health.left_out), so it is right either way."""
+    twin = {5: 8, 8: 5, 6: 7, 7: 6}[motor]
+    chk, found, t, _ = _fly_check(alloc, motor, moment_lead_s=0.2)
+    assert found is not None and found.motor in (motor, twin), found
+    assert t <= 2.0
+    ranked = [r[2] for r in chk.last]
+    assert ranked.count(motor) + ranked.count(twin) == 1           # one entry for the pair
+    # the same window judged thruster by thruster: the pair on top, and nothing named
+    chk._pairs = [[] for _ in chk._pairs]
+    assert chk._fit() is None
+    assert {chk.last[0][2], chk.last[1][2]} == {motor, twin}
 
 
 @pytest.mark.parametrize("motor", [1, 4])

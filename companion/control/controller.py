@@ -20,8 +20,17 @@ input reference is the minimum-norm thrusts of the feed-forward wrench
 (``f_ff = P tau_ff``, :attr:`companion.thrust.allocation.Allocator.pseudo_inverse`), and per tick::
 
     f = f_b + P tau_L1                          if within the thrust bounds, else
-    f = Allocator.thrusts(B f_b + tau_L1)       (bounded least squares: as close as possible)
+    f = f_b + k P tau_L1                        (the largest k in [0, 1] within the bounds)
     tau = B f                                   (what the thrusters make; applied, and fed to L1)
+
+The plan comes first when both do not fit: the NMPC's thrusts are the ones its prediction
+counted on, and the L1's share gets the slack they leave, in its own direction. Before, the sum
+went through the allocation's bounded least squares (``Allocator.thrusts(B f_b + tau_L1)``),
+which gave up parts of both, often the yaw moment, so that around a dead horizontal motor in
+strong current the heading ran off (full campaign run 643: 90 deg past the reference, 4.8 m of
+error). On the full campaign (1008 runs): L1 + NMPC's feasible failures 18 -> 16 of 404, all its
+runs 47 -> 49 of 504 (two more of the infeasible ones), feasible runs with thrust fraction
+0.7-1 15 -> 12 of 101.
 
 ``ControlResult.f`` carries ``f`` (PWM straight from it: :func:`companion.thrust.allocation.thrusts_to_pwm`
 with :attr:`TrackingController.thrusters`). :meth:`TrackingController.set_voltage` and
@@ -575,10 +584,20 @@ class TrackingController:
         """Thrust-level tail of a tick (module doc): f within the bounds, tau = B f."""
         alloc = self.allocator
         ok = self._ok
-        f = self.f_b + alloc.pseudo_inverse @ tau_l1 if self.use_l1 else self.f_b.copy()
+        g = alloc.pseudo_inverse @ tau_l1 if self.use_l1 else None
+        f = self.f_b + g if g is not None else self.f_b.copy()
         if np.maximum(alloc.lower - f, f - alloc.upper).max() > 0.0:
-            f = alloc.thrusts(self.tau_b + tau_l1) if np.isfinite(tau_l1).all() \
-                else np.clip(self.f_b, alloc.lower, alloc.upper)
+            f = np.clip(self.f_b, alloc.lower, alloc.upper)
+            if g is not None and np.isfinite(g).all():
+                # the plan first: the L1's share scaled into the slack the plan leaves
+                up, down = g > 1e-12, g < -1e-12
+                k = 1.0
+                if up.any():
+                    k = min(k, float(np.min(np.maximum(alloc.upper[up] - f[up], 0.0) / g[up])))
+                if down.any():
+                    k = min(k, float(np.min(np.maximum(f[down] - alloc.lower[down], 0.0) / -g[down])))
+                # (clipped again: shares below the 1e-12 cut, as a failed one's, stay out)
+                f = np.minimum(np.maximum(f + k * g, alloc.lower), alloc.upper)
         if not np.isfinite(f).all():
             f, ok = np.zeros(self.nmpc.nu), False
         tau = self.B @ f

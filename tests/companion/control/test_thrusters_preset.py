@@ -204,3 +204,31 @@ def test_rate_bound_only_for_thrusts(tmp_path):
     p.write_text(yaml.safe_dump(data))
     with pytest.raises(ConfigError, match="realtime.nmpc.thrust_rate_max"):
         load_controller_config(p, preset="realtime")
+
+
+def test_when_the_plan_and_the_l1_do_not_both_fit_the_plan_is_kept_and_the_l1_scaled(vehicle, cfg):
+    """Per tick f = f_b + P tau_L1 when it fits; when it does not, the NMPC's thrusts stay as
+    planned and the L1's share is scaled, in its own direction, into the slack they leave: the
+    thruster that binds ends at its bound, none goes past one, and tau = B f."""
+    ctrl = TrackingController(vehicle, cfg, load_trajectory("sine"), use_l1=True)
+    alloc = ctrl.allocator
+    x = np.zeros(12)
+    f_b = 0.5 * (alloc.lower + alloc.upper) + 0.3 * (alloc.upper - alloc.lower) * np.sin(np.arange(8))
+    f_b[1] = alloc.upper[1] - 1.0                          # 1 N of slack left on thruster 2
+    ctrl.f_b, ctrl.tau_b = f_b.copy(), alloc.B @ f_b
+    small = np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
+    g = alloc.pseudo_inverse @ small
+    r = ctrl._thrust_tick(x, small, -small, 0.0, True, True)
+    np.testing.assert_allclose(r.f, f_b + g, atol=1e-12)     # fits: the sum as it is
+    g2 = alloc.pseudo_inverse @ alloc.B[:, 1]
+    big = alloc.B[:, 1] * 40.0 / max(g2[1], 1e-9)          # pushes thruster 2 far past its bound
+    g = alloc.pseudo_inverse @ big
+    assert (f_b + g)[1] > alloc.upper[1] + 10.0
+    r = ctrl._thrust_tick(x, big, -big, 0.0, True, True)
+    d = r.f - f_b
+    k = float(d @ g / (g @ g))
+    np.testing.assert_allclose(d, k * g, atol=1e-9)           # the L1's direction, scaled
+    assert 0.0 < k < 1.0
+    assert np.all(r.f >= alloc.lower - 1e-9) and np.all(r.f <= alloc.upper + 1e-9)
+    assert np.isclose(r.f, alloc.upper).any() or np.isclose(r.f, alloc.lower).any()
+    np.testing.assert_allclose(r.tau, alloc.B @ r.f, atol=1e-9)

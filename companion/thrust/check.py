@@ -37,7 +37,8 @@ back by the column's ``moment_phase_deg`` (below, "The moments' phase"). For eac
 - ``E_j``, the explained size in N.
 
 Thruster ``j`` is the candidate at a tick when ``R2_j >= r2_min``, no other comes within
-``margin``, ``gain_min <= gain_j <= gain_max`` and ``E_j >= explained_min``; it is named when it
+``margin``, ``gain_min <= gain_j <= gain_max`` (``gain_min_strong`` instead of ``gain_min`` when
+``R2_j >= r2_strong``: below, "A strong fit") and ``E_j >= explained_min``; it is named when it
 has been the candidate on ``confirm_s`` of consecutive ticks. The check ends at ``duration_s``,
 or as soon as a thruster is named (by it or by the watch, which keeps running).
 
@@ -74,6 +75,16 @@ thruster alone: feasible failures NMPC 24 -> 19 and L1 + NMPC 18 -> 18 of 404, a
 and 51 -> 47 of 504; the dead motor itself named 258 -> 266 and 233 -> 257 of 336, another (its
 twin, mostly) 14 -> 20 and 8 -> 10; a healthy motor named in intact runs 27 -> 28 and 28 -> 29 of
 168.
+
+A strong fit. The estimate follows the probe with less than its full size: the filter's
+disturbance estimate on realistic sensors gave a dead vertical motor's pair R2 above 0.9 with a
+gain of 0.3-0.45 for seconds (campaign runs 432, 454, 488: named by the watch at 2.9-6.65 s, or
+never, each a failure). So a fit that explains at least ``r2_strong`` of the in-band response
+needs only ``gain_min_strong`` of the probe missing; a weaker fit still needs ``gain_min``. On
+the full campaign, against ``gain_min`` alone: feasible failures NMPC 19 -> 16 and L1 + NMPC
+16 -> 14 of 404, all runs 48 -> 43 and 49 -> 44 of 504, a healthy motor named in intact runs
+28 -> 29 and 29 -> 30 of 168; ``gain_min`` 0.3 for every fit gave 16 / 16 feasible, 44 / 46 all
+and 32 / 33 intact namings.
 
 Tried and not kept (full campaign, 1008 runs; feasible failures NMPC / L1 + NMPC of 404, all
 runs of 504, dead motor named for another of 336 each):
@@ -133,6 +144,8 @@ class CheckConfig:
     r2_min: float = 0.7
     margin: float = 0.15
     gain_min: float = 0.5
+    gain_min_strong: float = 0.3
+    r2_strong: float = 0.9
     gain_max: float = 1.7
     explained_min: float = 1.5
     torque_scale_m: float = 0.2
@@ -145,6 +158,10 @@ class CheckConfig:
             raise ValueError(f"thruster check amplitude {self.amplitude_n!r} N: must be in (0, 50]")
         if not self.hz or any(not (0.0 < h < 10.0) for h in self.hz):
             raise ValueError(f"thruster check frequencies {self.hz!r} Hz: each in (0, 10)")
+        if not (0.0 < self.gain_min_strong <= self.gain_min and self.r2_min <= self.r2_strong <= 1.0):
+            raise ValueError(f"thruster check strong fit (R2 {self.r2_strong!r}, gain "
+                             f"{self.gain_min_strong!r}): need 0 < gain <= gain_min and "
+                             "r2_min <= R2 <= 1")
         if len(self.moment_phase_deg) != 2 or any(not (math.isfinite(p) and abs(p) <= 180.0)
                                                  for p in self.moment_phase_deg):
             raise ValueError(f"thruster check moment phase {self.moment_phase_deg!r} deg: "
@@ -371,7 +388,8 @@ class ThrusterCheck:
         c = self.cfg
         r2, gain, motor, e = ranked[0]
         rival = ranked[1][0] if len(ranked) > 1 else 0.0
-        if r2 >= c.r2_min and r2 - rival >= c.margin and c.gain_min <= gain <= c.gain_max \
+        gain_min = c.gain_min_strong if r2 >= c.r2_strong else c.gain_min
+        if r2 >= c.r2_min and r2 - rival >= c.margin and gain_min <= gain <= c.gain_max \
                 and e >= c.explained_min:
             return ranked[0]
         return None

@@ -6,10 +6,12 @@
 # Flown through the companion's allocation at the vehicle file's 16 V (battery_v), the thruster
 # watch re-planning, the service's round trip; each row says whether the run was feasible (the
 # truth vehicle's wrench within its working thrusters' T200 bounds).
-# Measured (issue 22, 2 workers, 440 s, the engage check with its moments' phase and vertical
-# twins judged as one candidate, the twin of a vertical motor it names left out of the plan):
-# 95/1008 failed (NMPC 48, L1 + NMPC 47), 37/808 of the feasible ones (NMPC 19, 95.3 % pass;
-# L1 + NMPC 18, 95.5 %); twins judged apart 105 (54 / 51) and 42 (24 / 18); naming one only 113
+# Measured (issue 22, 2 workers, 407 s, the engage check with its moments' phase, vertical
+# twins judged as one candidate and a strong fit's lower gain bar, the twin of a vertical motor
+# it names left out of the plan, the NMPC's plan first at the thrust bounds): 87/1008 failed
+# (NMPC 43, L1 + NMPC 44), 30/808 of the feasible ones (NMPC 16, 96.0 % pass; L1 + NMPC 14,
+# 96.5 %); before the plan first and the strong fit 95 (48 / 47) and 37 (19 / 18); twins judged
+# apart 105 (54 / 51) and 42 (24 / 18); naming one only 113
 # (57 / 56) and 46 (27 / 19); the check without the phase 118 (59 / 59) and 50 (29 / 21); without the
 # check 143 (74 / 69) and 48 (27 / 21). Before (the +-50 box, B diag(alive) B+ tau, the one-sample
 # L1 on the look-ahead state, the tight filter tuning): 690/1008 (64 % / 73 %).

@@ -21,11 +21,12 @@ def alloc():
 
 
 def _fly_check(alloc, dead, delay_s=0.0, drift=True, seed=0, noise=0.5, seconds=3.0, failed=(),
-               moment_lead_s=0.0, config=None, moments=1.0):
+               moment_lead_s=0.0, config=None, moments=1.0, shown=1.0):
     """The check's probe on top of a varying plan, and an evidence that misses the dead motor's
     share of it ``delay_s`` late (plus a slow drift and noise, as the start's transient and the
     sensors give); its forces ``moment_lead_s`` later still than its moments (the estimate's
-    moment response leading its force response), its moments scaled by ``moments``. Returns
+    moment response leading its force response), its moments scaled by ``moments`` and all of it
+    by ``shown``. Returns
     (check, the motor it named or None,
     when, the probes)."""
     rng = np.random.default_rng(seed)
@@ -44,6 +45,7 @@ def _fly_check(alloc, dead, delay_s=0.0, drift=True, seed=0, noise=0.5, seconds=
         seen = missing[k - lag].copy() if k >= lag else np.zeros(6)
         seen[:3] = missing[k - lag - lead][:3] if k >= lag + lead else 0.0
         seen[3:] *= moments
+        seen *= shown
         slow = np.array([8.0, -5.0, 3.0, 0.5, -0.3, 0.4]) * math.sin(0.4 * t) if drift else 0.0
         y = -seen + slow + noise * rng.standard_normal(6)
         found = chk.judge(t, y)
@@ -141,6 +143,10 @@ def test_bad_check_settings_are_one_line_errors():
         CheckConfig(amplitude_n=0.0)
     with pytest.raises(ValueError, match="moment phase"):
         CheckConfig(moment_phase_deg=(40.0,))
+    with pytest.raises(ValueError, match="strong fit"):
+        CheckConfig(gain_min_strong=0.6)
+    with pytest.raises(ValueError, match="strong fit"):
+        CheckConfig(r2_strong=0.5)
     for field, value in (("thruster_check_s", 100), ("thruster_check_n", 0), ("thruster_check_n", "x")):
         with pytest.raises(ConfigError, match=field) as e:
             load_companion_config(**{field: value})
@@ -235,6 +241,22 @@ def test_a_dead_vertical_motor_whose_moments_lag_a_quarter_period_is_named_as_on
     chk._pairs = [[] for _ in chk._pairs]
     assert chk._fit() is None
     assert {chk.last[0][2], chk.last[1][2]} == {motor, twin}
+
+
+@pytest.mark.parametrize("motor", [2, 5])
+def test_a_strong_fit_with_under_half_of_the_probe_missing_is_named_and_a_weaker_one_is_not(alloc, motor):
+    """The estimate shows only 40 % of a dead motor's probe (its filter's attenuation at the
+    probe's frequency). The fit explains over 0.9 of the in-band response: named, with a loss
+    gain below gain_min. The same evidence with the strong fit's bar at R2 = 1 (or the strong
+    gain at gain_min: the rule off either way) names nothing."""
+    cfg = CheckConfig()
+    assert cfg.gain_min_strong < 0.4 < cfg.gain_min
+    chk, found, _, _ = _fly_check(alloc, motor, drift=False, noise=0.2, shown=0.4)
+    assert found is not None and found.motor == motor and cfg.gain_min_strong <= found.loss < cfg.gain_min
+    assert chk.last[0][0] >= cfg.r2_strong
+    for off in (CheckConfig(r2_strong=1.0), CheckConfig(gain_min_strong=cfg.gain_min)):
+        _, found, _, _ = _fly_check(alloc, motor, drift=False, noise=0.2, shown=0.4, config=off)
+        assert found is None, found
 
 
 @pytest.mark.parametrize("motor", [1, 4])

@@ -198,6 +198,37 @@ def column_fits(y: np.ndarray, F: np.ndarray, B: np.ndarray, w: np.ndarray
     return a, r2, np.sqrt(explained / n)
 
 
+class _Rows:
+    """The last ``cap`` rows of width ``k``, oldest first, as one contiguous view without a copy:
+    each row is written twice, at its slot and ``cap`` slots later, so the window never wraps.
+    (A deque of rows cost a (cap, k) array built every tick: ~30 us of the watch's ~0.25 ms.)"""
+
+    def __init__(self, cap: int, k: int) -> None:
+        self.cap = int(cap)
+        self._buf = np.zeros((2 * self.cap, int(k)))
+        self._i = 0          # the slot the next row goes to
+        self._n = 0
+
+    def append(self, row: np.ndarray) -> None:
+        i = self._i
+        self._buf[i] = row
+        self._buf[i + self.cap] = row
+        self._i = i + 1 if i + 1 < self.cap else 0
+        if self._n < self.cap:
+            self._n += 1
+
+    def view(self) -> np.ndarray:
+        """The rows held, oldest first (a view: valid until the next append)."""
+        end = self._i + self.cap
+        return self._buf[end - self._n:end]
+
+    def clear(self) -> None:
+        self._i = self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+
 class ThrusterHealth:
     """Names a failed thruster from a disturbance estimate (the filter's or the L1's) and the
     commanded thrusts (module doc).
@@ -232,8 +263,8 @@ class ThrusterHealth:
     def reset(self) -> None:
         """Forget the history (e.g. at engage); the failed set is kept."""
         self._pending: deque[tuple[np.ndarray, np.ndarray]] = deque()
-        self._d: deque[np.ndarray] = deque(maxlen=self._nw + self._nb)   # deficits (6,)
-        self._f: deque[np.ndarray] = deque(maxlen=self._nw + self._nb)   # thrusts paired with them
+        self._d = _Rows(self._nw + self._nb, 6)         # deficits (6,)
+        self._f = _Rows(self._nw + self._nb, self.n)    # thrusts paired with them
         self._candidate: int | None = None
         self._count = 0
         self._lagged: np.ndarray | None = None    # the thrusts through the evidence's lag
@@ -272,7 +303,7 @@ class ThrusterHealth:
         f_then, deficit_then = self._pending.popleft()
         self._d.append(s - deficit_then)
         self._f.append(f_then)
-        if len(self._d) < (self._d.maxlen if not self.cfg.start_centred else self._nw):
+        if len(self._d) < (self._d.cap if not self.cfg.start_centred else self._nw):
             return None
         return self._judge(float(t))
 
@@ -299,8 +330,8 @@ class ThrusterHealth:
         return share_u >= share_j - m
 
     def _judge(self, t: float) -> int | None:
-        d = np.array(self._d)
-        F = np.array(self._f)
+        d = self._d.view()
+        F = self._f.view()
         nb = len(d) - self._nw
         # what was normal: the baseline before the window; before there is one (at engage, after
         # a naming), the window's own mean (a thruster dead from the start, module doc)

@@ -507,3 +507,24 @@ def test_the_campaign_flies_on_when_a_vertical_motor_named_by_the_check_takes_it
     assert ctrl.failed == [5, 8]
     assert set(fl.allocator.cfg.failed) == {5, 8}
     assert [text for _, text in fl.session.link.lines] == ["thruster 8 out too: 5's twin"]
+
+
+def test_the_watch_window_holds_the_last_rows_oldest_first_as_a_deque_would():
+    """The watch's ring (companion.thrust.health._Rows) against a deque of the same length,
+    over appends past its capacity many times and a clear in the middle: the same rows, in
+    the same order, as one contiguous array."""
+    from collections import deque
+    from companion.thrust.health import _Rows
+
+    rng = np.random.default_rng(3)
+    ring, ref = _Rows(7, 3), deque(maxlen=7)
+    for k in range(60):
+        if k == 25:
+            ring.clear()
+            ref.clear()
+        row = rng.normal(size=3)
+        ring.append(row)
+        ref.append(row)
+        v = ring.view()
+        assert len(ring) == len(ref) and v.shape == (len(ref), 3)
+        assert np.array_equal(v, np.array(ref)) and v.flags["C_CONTIGUOUS"]

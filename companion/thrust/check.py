@@ -87,7 +87,9 @@ the full campaign, against ``gain_min`` alone: feasible failures NMPC 19 -> 16 a
 and 32 / 33 intact namings. Also measured against it and not kept: ``r2_min`` 0.5 for a fit
 whose gain is 0.8-1.25 (a whole motor's share; a dead motor 1's fit explained only 0.4-0.65 at
 a full gain in runs 389, 599, 886): 17 / 15 feasible, 45 / 46 all, intact namings 37 / 33; the
-probe at 15 N (``engage.thruster_check_n``): 18 / 23, 52 / 58; at 7.5 N: 17 / 20, 48 / 52.
+probe at 15 N (``engage.thruster_check_n``): 18 / 23, 52 / 58; at 7.5 N: 17 / 20, 48 / 52;
+``confirm_s`` 0.15 (the twins' flip that the confirmation was for is now one candidate's):
+15 / 16, 42 / 47.
 
 Tried and not kept (full campaign, 1008 runs; feasible failures NMPC / L1 + NMPC of 404, all
 runs of 504, dead motor named for another of 336 each):

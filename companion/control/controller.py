@@ -75,7 +75,7 @@ from typing import Callable
 
 import numpy as np
 
-from companion.thrust.allocation import Allocator
+from companion.thrust.allocation import Allocator, scale_within
 from companion.config import ConfigError, Section, read_yaml
 from companion.control.l1 import L1Adaptive, L1Config, parse_l1_config
 from companion.model import NU, NX, Vehicle, inverse_dynamics, load_vehicle
@@ -589,14 +589,9 @@ class TrackingController:
         if np.maximum(alloc.lower - f, f - alloc.upper).max() > 0.0:
             f = np.clip(self.f_b, alloc.lower, alloc.upper)
             if g is not None and np.isfinite(g).all():
-                # the plan first: the L1's share scaled into the slack the plan leaves
-                up, down = g > 1e-12, g < -1e-12
-                k = 1.0
-                if up.any():
-                    k = min(k, float(np.min(np.maximum(alloc.upper[up] - f[up], 0.0) / g[up])))
-                if down.any():
-                    k = min(k, float(np.min(np.maximum(f[down] - alloc.lower[down], 0.0) / -g[down])))
-                # (clipped again: shares below the 1e-12 cut, as a failed one's, stay out)
+                # the plan first: the L1's share scaled into the slack the plan leaves (clipped
+                # again: shares below scale_within's 1e-12 cut, as a failed one's, stay out)
+                k = scale_within(f, g, alloc.lower, alloc.upper)
                 f = np.minimum(np.maximum(f + k * g, alloc.lower), alloc.upper)
         if not np.isfinite(f).all():
             f, ok = np.zeros(self.nmpc.nu), False

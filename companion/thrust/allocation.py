@@ -47,7 +47,7 @@ import numpy as np
 
 from companion.thrust.thrusters import T200Curve, ThrusterConfig, allocation_matrix
 
-__all__ = ["Allocator", "pwm_to_wrench", "thrusts_to_pwm",
+__all__ = ["Allocator", "pwm_to_wrench", "thrusts_to_pwm", "scale_within",
            "thrust_bounds", "BoundedLeastSquares", "AXES"]
 
 log = logging.getLogger(__name__)
@@ -99,6 +99,20 @@ def thrust_bounds(cfg: ThrusterConfig, curve: T200Curve | None = None
     lower = np.where(active, np.where(dirs > 0, -R, -F), 0.0)
     upper = np.where(active, np.where(dirs > 0, F, R), 0.0)
     return lower, upper
+
+
+def scale_within(f: np.ndarray, d: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
+    """The largest ``s`` in [0, 1] with ``lower <= f + s d <= upper`` for thrusts ``f`` within
+    the bounds (a thruster already past one gives 0); entries of ``d`` within 1e-12 of zero do
+    not bind. For what is added on top of thrusts already chosen: the engage check's probe, the
+    L1's share on top of the NMPC's plan."""
+    up, down = d > 1e-12, d < -1e-12
+    s = 1.0
+    if up.any():
+        s = min(s, float(np.min(np.maximum(upper[up] - f[up], 0.0) / d[up])))
+    if down.any():
+        s = min(s, float(np.min(np.maximum(f[down] - lower[down], 0.0) / -d[down])))
+    return s
 
 
 def thrusts_to_pwm(thrusts: Any, cfg: ThrusterConfig, curve: T200Curve | None = None

@@ -128,6 +128,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from companion.thrust.allocation import scale_within
 from companion.thrust.health import ThrusterFailure, diagonal_twin, pushes_vertically, wrench_weights
 
 __all__ = ["CheckConfig", "ThrusterCheck", "null_basis"]
@@ -266,8 +267,9 @@ class ThrusterCheck:
                 if bb > 1e-12:
                     members.append((int(j), bw, bb))
         # per column: its vertical diagonal twins (health.diagonal_twin), judged as one candidate
-        # (module doc, "Vertical twins"): (j, k, W B_jk, (B_jk' W B_jk)^-1) for the span of both
-        self._pairs: list[list[tuple[int, int, np.ndarray, np.ndarray]]] = []
+        # (module doc, "Vertical twins"): (j, k, P) with P = W B_jk (B_jk' W B_jk)^-1 B_jk', so
+        # that resp @ P is the in-band response's weighted projection onto the span of both
+        self._pairs: list[list[tuple[int, int, np.ndarray]]] = []
         for members in self._members:
             idx = {j for j, _, _ in members}
             pairs = []
@@ -276,11 +278,12 @@ class ThrusterCheck:
                 k = None if twin is None else twin - 1
                 if k is not None and k in idx and j < k:
                     Bp = self.B[:, [j, k]]
-                    pairs.append((j, k, Bp * w[:, None], np.linalg.inv(Bp.T @ (Bp * w[:, None]))))
+                    BpW = Bp * w[:, None]
+                    pairs.append((j, k, BpW @ np.linalg.inv(Bp.T @ BpW) @ Bp.T))
             self._pairs.append(pairs)
         self._key = {j + 1: j + 1 for j in range(self.n)}       # a candidate's identity
         for pairs in self._pairs:
-            for j, k, _, _ in pairs:
+            for j, k, _ in pairs:
                 self._key[k + 1] = j + 1
         # per column, by its thrusters' force: (horizontal, vertical) of moment_phase_deg
         self._phase = []
@@ -318,13 +321,7 @@ class ThrusterCheck:
             return f
         assert self._t0 is not None
         n = self.cfg.amplitude_n * (self.V @ np.sin(self.omega * (t - self._t0)))
-        up, down = n > 1e-12, n < -1e-12
-        s = 1.0
-        if up.any():
-            s = min(s, float(np.min(np.maximum(upper[up] - f[up], 0.0) / n[up])))
-        if down.any():
-            s = min(s, float(np.min(np.maximum(f[down] - lower[down], 0.0) / -n[down])))
-        self._scale = s
+        self._scale = s = scale_within(f, n, lower, upper)
         return f + s * n
 
     def judge(self, t: float, evidence: Any) -> ThrusterFailure | None:
@@ -379,9 +376,9 @@ class ThrusterCheck:
                 e_j = float(fit @ fit) * bb
                 gain = math.hypot(*ab) / (self.cfg.amplitude_n * abs(self.V[j, g]))
                 alone[j] = (e_j / total, gain, j + 1, math.sqrt(e_j / len(tt)))
-            for j, k, BpW, Ginv in self._pairs[g]:
+            for j, k, P in self._pairs[g]:
                 # the span of both twins: R2 and E of the pair, named by the better of the two
-                fit = X[:, 1:] @ (resp @ BpW @ Ginv @ self.B[:, [j, k]].T)     # (k, 6)
+                fit = X[:, 1:] @ (resp @ P)                                     # (k, 6)
                 e_p = float(np.einsum("ki,ki,i->", fit, fit, w))
                 best = max(alone.pop(j), alone.pop(k))
                 ranked.append((e_p / total, best[1], best[2], math.sqrt(e_p / len(tt))))

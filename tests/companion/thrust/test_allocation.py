@@ -279,3 +279,18 @@ def test_warm_start_does_not_change_results(cfg):
         f_warm = warm.thrusts(w)
         f_cold = cold.thrusts(w)
         assert np.allclose(f_warm, f_cold, rtol=0, atol=1e-6)
+
+
+def test_scale_within_is_the_largest_step_that_stays_inside_the_bounds():
+    """scale_within (what the engage check's probe and the L1's share on top of the plan both
+    use): the whole step when it fits, else the step that brings the binding thruster to its
+    bound, 0 for a thruster already at one, and entries near zero never bind."""
+    from companion.thrust.allocation import scale_within
+
+    lo, hi = np.full(3, -10.0), np.full(3, 20.0)
+    f = np.array([0.0, 15.0, -8.0])
+    assert scale_within(f, np.array([1.0, 1.0, -1.0]), lo, hi) == 1.0
+    assert scale_within(f, np.array([0.0, 10.0, 0.0]), lo, hi) == 0.5       # 15 + 5 = 20
+    assert scale_within(f, np.array([0.0, 0.0, -4.0]), lo, hi) == 0.5       # -8 - 2 = -10
+    assert scale_within(np.array([0.0, 20.0, 0.0]), np.array([1.0, 1.0, 1.0]), lo, hi) == 0.0
+    assert scale_within(f, np.array([1e-13, 0.0, 0.0]), lo, np.array([0.0, 20.0, 20.0])) == 1.0

@@ -26,9 +26,7 @@ def _fly_check(alloc, dead, delay_s=0.0, drift=True, seed=0, noise=0.5, seconds=
     share of it ``delay_s`` late (plus a slow drift and noise, as the start's transient and the
     sensors give); its forces ``moment_lead_s`` later still than its moments (the estimate's
     moment response leading its force response), its moments scaled by ``moments`` and all of it
-    by ``shown``. Returns
-    (check, the motor it named or None,
-    when, the probes)."""
+    by ``shown``. Returns (check, the motor it named or None, when, the probes)."""
     rng = np.random.default_rng(seed)
     chk = ThrusterCheck(alloc.B, PERIOD, config, failed=failed)
     chk.start(0.0)

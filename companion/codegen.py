@@ -26,7 +26,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-__all__ = ["compiled", "compiled_library", "FastCall", "cache_dir", "compile_watch", "CompileWatch"]
+__all__ = ["compiled", "compiled_set", "compiled_library", "FastCall", "cache_dir", "compile_watch", "CompileWatch"]
 
 log = logging.getLogger(__name__)
 
@@ -118,43 +118,57 @@ def compiled(fn: ca.Function, *, flags: tuple[str, ...] = ("-O1",),
     ``fn`` is returned and one warning logged. Returns (function, info) with
     info = {"compiled", "cached", "compile_s", "path"}.
     """
+    fns, info = compiled_set(fn.name(), [fn], flags=flags, compiler=compiler)
+    return fns[fn.name()], info
+
+
+def compiled_set(name: str, fns: list[ca.Function], *, flags: tuple[str, ...] = ("-O1",),
+                 compiler: str | None = None) -> tuple[dict[str, ca.Function], dict]:
+    """:func:`compiled` for several functions in one library (one C file: the functions they
+    call are generated and compiled once), by name. Returns ({name: function}, info)."""
     global _warned_no_compiler
     cc = compiler or os.environ.get("CC") or "gcc"
-    key = hashlib.sha256("\n".join([fn.serialize(), ca.__version__, cc, " ".join(flags)])
+    key = hashlib.sha256("\n".join([f.serialize() for f in fns] + [ca.__version__, cc,
+                                                                    " ".join(flags)])
                          .encode()).hexdigest()[:20]
     d = cache_dir()
-    so = d / f"{fn.name()}_{key}.so"
+    so = d / f"{name}_{key}.so"
     info = {"compiled": False, "cached": False, "compile_s": 0.0, "path": str(so)}
+
+    def external() -> dict[str, ca.Function]:
+        return {f.name(): ca.external(f.name(), str(so)) for f in fns}
+
     if so.exists():
         info.update(compiled=True, cached=True)
-        return ca.external(fn.name(), str(so)), info
+        return external(), info
     if shutil.which(cc) is None:
         if not _warned_no_compiler:
             log.warning("no C compiler %r found: the NMPC runs interpreted (slower); install gcc "
                         "for the compiled fast path", cc)
             _warned_no_compiler = True
-        return fn, info
+        return {f.name(): f for f in fns}, info
     t0 = time.perf_counter()
 
     def generate(tmp: Path, out: Path) -> tuple[list[str], int]:
-        src = f"{fn.name()}_{key}.c"
+        src = f"{name}_{key}.c"
         cg = ca.CodeGenerator(src, {"with_header": False})
-        cg.add(fn)
+        for f in fns:
+            cg.add(f)
         cg.generate(str(tmp) + os.sep)
         cmd = [cc, *flags, "-shared", "-fPIC", "-o", str(out), str(tmp / src), "-lm"]
         return cmd, (tmp / src).stat().st_size
 
     try:
-        _build_into_cache(so, fn.name(), generate, announce=True)
+        _build_into_cache(so, name, generate, announce=True)
     except (OSError, subprocess.CalledProcessError) as exc:
         msg = getattr(exc, "stderr", "") or str(exc)
-        log.warning("compiling %s failed, running interpreted: %s", fn.name(),
+        log.warning("compiling %s failed, running interpreted: %s", name,
                     msg.strip().splitlines()[-1] if msg.strip() else exc)
-        return fn, info
+        return {f.name(): f for f in fns}, info
     info.update(compiled=True, compile_s=time.perf_counter() - t0)
     log.log(logging.INFO if info["compile_s"] >= 0.5 else logging.DEBUG,
-            "compiled %s in %.1f s", fn.name(), info["compile_s"])
-    return ca.external(fn.name(), str(so)), info
+            "compiled %s in %.1f s", name, info["compile_s"])
+    return external(), info
 
 
 def compiled_library(name: str, fns: list[ca.Function], source: str, *,

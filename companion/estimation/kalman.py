@@ -90,9 +90,9 @@ from scipy.stats import chi2
 from companion.estimation.gates import held_fix
 from companion.estimation.linkdelay import round_trip
 from companion.model import NU, NX, Rzyx, Vehicle, dynamics
-from companion.codegen import FastCall, compiled
+from companion.codegen import FastCall, compiled_set
 
-__all__ = ["ACTIVE_ATTITUDE_REINIT", "FUNCTION_NAMES", "NS", "KalmanEstimator", "KalmanTuning",
+__all__ = ["ACTIVE_ATTITUDE_REINIT", "FUNCTION_NAMES", "FUSE_STEPS", "NS", "KalmanEstimator", "KalmanTuning",
            "TickBatch", "command_delay", "delay_estimate", "parse_tuning"]
 
 log = logging.getLogger(__name__)
@@ -206,12 +206,27 @@ def parse_tuning(sec: Any) -> KalmanTuning:
 #: K = P H' S^-1 (the rows of :data:`_CONSIDER` zeroed), s' = s + K y,
 #: P' = (I - K H) P (I - K H)' + K diag(r) K' (symmetrised),
 #: nis_b = y_b' S_bb^-1 y_b per block b.
-FUNCTION_NAMES = ("kf_predict", "kf_steps", "kf_update_attitude", "kf_update_position",
-                  "kf_update_depth")
+#:   kf_predicts (s, P, taus, hs, qs) -> (s', P'): FUSE_STEPS kf_predict steps in one call,
+#:              each with its own wrench, length and noise (a column of taus, hs, qs)
+#:   kf_fuse_attitudeN / kf_fuse_positionN / kf_fuse_depthN (s, P, taus, hs, qs, z, r) ->
+#:              (s', P', nis), N = 0..FUSE_STEPS: N kf_predict steps, then that update: one
+#:              call per sample (a propagation of more than FUSE_STEPS steps starts with
+#:              kf_predicts); N is exact, since a step of length 0 would still cost its Jacobian
 #: consecutive refused positions that are logged as a WARNING (fewer: INFO)
 POSITION_RUN_WARNING = 3
 #: steps of kf_steps per call (a step of length 0 is none): the look-ahead in one or two calls
 STEPS_PER_CALL = 5
+#: covariance steps per kf_predicts / kf_fuse_* call: the propagation from one sample to the
+#: next (<= max_step each, cut at wrench events) mostly fits in one, so a sample costs one
+#: compiled call instead of one per step and one for the update (issue 26; the filter's time
+#: is then mostly the covariance steps' arithmetic, about 10 us each here)
+FUSE_STEPS = 4
+#: the functions a filter calls (compiled together by :meth:`KalmanEstimator.compile`); the
+#: single steps and updates are their parts
+CALLED = ("kf_steps", "kf_predicts") + tuple(
+    f"kf_fuse_{kind}{n}" for kind in ("attitude", "position", "depth") for n in range(FUSE_STEPS + 1))
+FUNCTION_NAMES = ("kf_predict", "kf_update_attitude", "kf_update_position", "kf_update_depth") \
+    + CALLED
 #: states an update may not move (a Schmidt "consider" update, the Joseph form keeping P
 #: consistent): the AHRS says nothing about where the vehicle is or how it translates (position,
 #: body velocity, force disturbance), nor the pressure sensor about x and y. Only a correlation
@@ -279,19 +294,30 @@ def _functions(vehicle: Vehicle) -> dict[str, ca.Function]:
                for _, rows in _BLOCKS[name]]
         out[name] = ca.Function(name, [m_s, m_P, z, r],
                                 [m_s + ca.mtimes(K, y), 0.5 * (P1 + P1.T), ca.vertcat(*nis)])
+    for n in range(FUSE_STEPS + 1):      # n steps (exactly: a step of length 0 still costs)
+        b_taus, b_hs = ca.MX.sym("taus", NU, n), ca.MX.sym("hs", n)
+        b_qs = ca.MX.sym("qs", NS, n)
+        sk, Pk = m_s, m_P
+        for k in range(n):
+            sk, Pk = out["kf_predict"](sk, Pk, b_taus[:, k], b_hs[k], b_qs[:, k])
+        batch = [m_s, m_P, b_taus, b_hs, b_qs]
+        if n == FUSE_STEPS:
+            out["kf_predicts"] = ca.Function("kf_predicts", batch, [sk, Pk])
+        for name, hx in meas.items():
+            z, r = ca.MX.sym("z", hx.shape[0]), ca.MX.sym("r", hx.shape[0])
+            fused = name.replace("kf_update_", "kf_fuse_") + str(n)
+            out[fused] = ca.Function(fused, batch + [z, r], out[name](sk, Pk, z, r))
     return out
 
 
 @functools.lru_cache(maxsize=8)
 def _compiled_functions(vehicle: Vehicle) -> tuple[dict[str, ca.Function], dict]:
-    """:func:`_functions` as compiled C (companion.codegen.compiled: cached on disk, interpreted
-    without a compiler). Returns (functions, {"compiled": all compiled, "compile_s": total})."""
-    fns, info = {}, {"compiled": True, "compile_s": 0.0}
-    for name, fn in _functions(vehicle).items():
-        fns[name], i = compiled(fn)
-        info["compiled"] = info["compiled"] and i["compiled"]
-        info["compile_s"] += i["compile_s"]
-    return fns, info
+    """The :data:`CALLED` functions of :func:`_functions` as compiled C, in one library
+    (companion.codegen.compiled_set: cached on disk, interpreted without a compiler). Returns
+    (functions, {"compiled", "compile_s"})."""
+    every = _functions(vehicle)
+    fns, i = compiled_set("kalman", [every[name] for name in CALLED])
+    return fns, {"compiled": i["compiled"], "compile_s": i["compile_s"]}
 
 
 def _wrap(a: np.ndarray | float) -> Any:
@@ -428,11 +454,19 @@ class KalmanEstimator:
         #: prior variances: pose, velocities, disturbance forces (N^2) and torques
         self._P0 = np.array([100.0] * 3 + [1.0] * 3 + [4.0] * 3 + [4.0] * 3 + [100.0] * 3 + [1.0] * 3)
         self._R_pos = np.array([tc.position_std] * 2 + [tc.depth_std] + [tc.velocity_std] * 3) ** 2
+        # the process noise per second (known / unknown wrench) and its pose part per h^3 / 3
+        a, al = tc.accel_noise ** 2, tc.alpha_noise ** 2
+        self._q_rates = {
+            known: np.array([0.0] * 6 + [a] * 3 + [al] * 3
+                            + [(tc.force_walk if known else tc.unknown_force_walk) ** 2] * 3
+                            + [(tc.torque_walk if known else tc.unknown_torque_walk) ** 2] * 3)
+            for known in (False, True)}
+        self._q_cube = np.array([a] * 3 + [al] * 3 + [0.0] * 12)
         self.reset()
 
     # -- the model's code -----------------------------------------------------------------------
     def _use(self, fns: dict[str, ca.Function]) -> None:
-        self._fn = {name: FastCall(fn) for name, fn in fns.items()}
+        self._fn = {name: FastCall(fns[name]) for name in CALLED}
 
     def compile(self) -> dict:
         """Use the compiled functions (compiling them on a first run, else from the disk cache;
@@ -546,22 +580,29 @@ class KalmanEstimator:
         return out
 
     def _q(self, h: float, inp: _Input | None) -> np.ndarray:
-        tc = self.tuning
-        known = inp is not None and inp.known
-        fw = tc.force_walk if known else tc.unknown_force_walk
-        tw = tc.torque_walk if known else tc.unknown_torque_walk
-        q = np.zeros(NS)
-        q[6:9] = tc.accel_noise ** 2 * h
-        q[9:12] = tc.alpha_noise ** 2 * h
-        q[12:15] = fw ** 2 * h
-        q[15:18] = tw ** 2 * h
-        # the velocity noise integrates into the pose over the step (first order)
-        q[0:3] = tc.accel_noise ** 2 * h ** 3 / 3
-        q[3:6] = tc.alpha_noise ** 2 * h ** 3 / 3
-        return q
+        """The process noise of a step of ``h`` s under ``inp``: the velocities' and the
+        disturbance's random walks, the velocity noise integrated into the pose (first order)."""
+        rate, cube = self._q_rates[inp is not None and inp.known], self._q_cube
+        return rate * h + cube * h ** 3 / 3
+
+    def _fill(self, fn: FastCall, chunk: list[tuple[float, float, _Input | None]]) -> None:
+        """The wrench, length and noise of each step of ``chunk`` into ``fn``'s batch inputs
+        (taus, hs, qs: one column per step, column-major)."""
+        n = len(chunk)
+        taus = fn.args[2].reshape(n, NU)
+        qs = fn.args[4].reshape(n, NS)
+        hs = fn.args[3]
+        for k, (a, b, inp) in enumerate(chunk):
+            q = qs[k]
+            q[:] = self._q(b - a, inp)
+            if inp is not None and inp.jump is not None and a == inp.t:
+                q[6:12] += inp.jump       # the change may act a little earlier or later
+            taus[k] = self._mean_wrench(inp, a, b)
+            hs[k] = b - a
 
     def _propagate(self, s: np.ndarray, P: np.ndarray | None, t0: float, t1: float
                    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(s, P) from t0 to t1 under the applied wrenches (P None: the state alone)."""
         segs = self._segments(t0, t1)
         if P is None:                     # the state alone: STEPS_PER_CALL steps a call
             fn = self._fn["kf_steps"]
@@ -578,17 +619,15 @@ class KalmanEstimator:
             if not np.isfinite(s).all():
                 raise FloatingPointError("estimator propagation diverged")
             return s, None
-        fn = self._fn["kf_predict"]
-        args = fn.args
-        for a, b, inp in segs:
-            q = self._q(b - a, inp)
-            if inp is not None and inp.jump is not None and a == inp.t:
-                q[6:12] += inp.jump       # the change may act a little earlier or later
-            args[0][:] = s
-            args[1][:] = P.ravel(order="F")
-            args[2][:] = self._mean_wrench(inp, a, b)
-            args[3][0] = b - a
-            args[4][:] = q
+        return self._predicts(s, P, segs)
+
+    def _predicts(self, s: np.ndarray, P: np.ndarray, segs: list) -> tuple[np.ndarray, np.ndarray]:
+        """(s, P) over ``segs``, a whole number of FUSE_STEPS steps, FUSE_STEPS a call."""
+        fn = self._fn["kf_predicts"]
+        for c in range(0, len(segs), FUSE_STEPS):
+            self._fill(fn, segs[c:c + FUSE_STEPS])
+            fn.args[0][:] = s
+            fn.args[1][:] = P.ravel(order="F")
             fn()
             s = fn.res[0].copy()
             P = fn.res[1].reshape(NS, NS, order="F").copy()
@@ -597,22 +636,32 @@ class KalmanEstimator:
         return s, P
 
     # -- measurements ------------------------------------------------------------------------------
-    def _update(self, smp: _Sample, s: np.ndarray, P: np.ndarray, gate: bool
-                ) -> tuple[np.ndarray, np.ndarray, str]:
-        """The Kalman update with ``smp`` at (s, P) (:data:`FUNCTION_NAMES`); with ``gate``, a
-        block whose NIS is above its chi-square bound refuses the whole sample: (s, P, reason)."""
+    def _step(self, smp: _Sample, gate: bool) -> tuple[np.ndarray, np.ndarray, str]:
+        """The filter from (self.s, self.P) at self.t propagated to ``smp.t`` and updated with
+        ``smp`` (:data:`FUNCTION_NAMES`: the last FUSE_STEPS steps and the update in one call);
+        with ``gate``, a block whose NIS is above its chi-square bound refuses the whole sample:
+        (s, P, reason), s and P then meaningless."""
+        segs = self._segments(self.t, smp.t)
+        head = max(0, len(segs) - FUSE_STEPS)
+        head += (-head) % FUSE_STEPS if head else 0        # whole kf_predicts calls first
+        s, P = self.s, self.P
+        if head:
+            s, P = self._predicts(s, P, segs[:head])
         if smp.kind == "attitude":
             name, z, r = "kf_update_attitude", smp.z, self._R_att
         elif smp.rows.size == 6:
             name, z, r = "kf_update_position", smp.z, self._R_pos
         else:
             name, z, r = "kf_update_depth", smp.z[2:3], self._R_pos[2:3]
-        fn = self._fn[name]
+        fn = self._fn[f"{name.replace('update', 'fuse')}{len(segs) - head}"]
+        self._fill(fn, segs[head:])
         fn.args[0][:] = s
         fn.args[1][:] = P.ravel(order="F")
-        fn.args[2][:] = z
-        fn.args[3][:] = r
+        fn.args[5][:] = z
+        fn.args[6][:] = r
         fn()
+        if not np.isfinite(fn.res[0]).all():
+            raise FloatingPointError("estimator propagation diverged")
         if gate:
             for (block, _rows), nis in zip(_BLOCKS[name], fn.res[2]):
                 if not nis <= self._gate[block]:
@@ -664,8 +713,7 @@ class KalmanEstimator:
         if smp.t < self.t - 1e-12:
             ok = self._late(smp)
         else:
-            s, P = self._propagate(self.s, self.P, self.t, smp.t)
-            s, P, why = self._update(smp, s, P, gate=True)
+            s, P, why = self._step(smp, gate=True)
             ok = not why
             if ok:
                 self.s, self.P, self.t = s, P, smp.t
@@ -715,8 +763,7 @@ class KalmanEstimator:
 
     def _refuse(self, samples: list[_Sample]) -> None:
         for smp in samples:
-            s, P = self._propagate(self.s, self.P, self.t, smp.t)
-            s, P, _ = self._update(smp, s, P, gate=False)
+            s, P, _ = self._step(smp, gate=False)
             self.s, self.P, self.t = s, P, smp.t
             self._posts.append(_Post(smp.t, s.copy(), P.copy(), smp))
 
@@ -728,8 +775,7 @@ class KalmanEstimator:
             self.s, self.P, self.t, self._posts = keep
             self._count(src, f"{smp.kind} older than the history")
             return False
-        s, P = self._propagate(self.s, self.P, self.t, smp.t)
-        s, P, why = self._update(smp, s, P, gate=True)
+        s, P, why = self._step(smp, gate=True)
         if why:
             self.s, self.P, self.t, self._posts = keep
             self._count(src, why)

@@ -7,17 +7,21 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import casadi as ca
 import numpy as np
 import pytest
 
 from companion.config import ConfigError, read_yaml, resolve
 from companion.estimation.kalman import (
     ACTIVE_ATTITUDE_REINIT,
+    FUSE_STEPS,
+    NS,
     KalmanEstimator,
     KalmanTuning,
     TickBatch,
     command_delay,
     delay_estimate,
+    _functions,
     parse_tuning,
 )
 from companion.model import Rzyx, rk4
@@ -514,6 +518,33 @@ def test_the_compiled_filter_gives_the_interpreted_numbers(vehicle, run):
     assert (a.att.fused, a.pos.fused) == (b.att.fused, b.pos.fused) and a.reasons == b.reasons
     assert np.allclose(a.state(a.t + 0.1), b.state(b.t + 0.1), atol=1e-9)
     assert np.allclose(a.covariance(), b.covariance(), atol=1e-9)
+
+
+def test_one_fusing_call_is_its_steps_and_its_update_exactly(vehicle):
+    """A sample's propagation and update in one call (kf_fuse_<kind>N, issue 26) gives, bit
+    for bit, N single kf_predict steps followed by kf_update_<kind>, for every N it is built
+    for and every kind; kf_predicts is FUSE_STEPS such steps."""
+    fns = _functions(vehicle)
+    rng = np.random.default_rng(3)
+    s0 = np.concatenate([rng.normal(0, 0.3, 12), rng.normal(0, 2.0, 6)])
+    A = rng.normal(0, 0.1, (NS, NS))
+    P0 = A @ A.T + np.eye(NS) * 0.01
+    for n in range(FUSE_STEPS + 1):
+        taus = rng.normal(0, 20.0, (6, n))
+        hs = rng.uniform(0.001, 0.02, n)
+        qs = rng.uniform(0.0, 1e-3, (NS, n))
+        s, P = ca.DM(s0), ca.DM(P0)
+        for k in range(n):
+            s, P = fns["kf_predict"](s, P, taus[:, k], hs[k], qs[:, k])
+        if n == FUSE_STEPS:
+            sb, Pb = fns["kf_predicts"](s0, P0, taus, hs, qs)
+            assert np.array_equal(np.array(sb), np.array(s)) and np.array_equal(np.array(Pb), np.array(P))
+        for kind, m in (("attitude", 6), ("position", 6), ("depth", 1)):
+            z, r = rng.normal(0, 0.5, m), rng.uniform(1e-4, 1e-2, m)
+            want = fns[f"kf_update_{kind}"](s, P, z, r)
+            got = fns[f"kf_fuse_{kind}{n}"](s0, P0, taus, hs, qs, z, r)
+            for w, g in zip(want, got):
+                assert np.array_equal(np.array(w), np.array(g)), (kind, n)
 
 
 def test_tick_batch_keeps_the_latest_attitude_every_new_fix_and_the_latest_repeat():

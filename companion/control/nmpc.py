@@ -429,6 +429,14 @@ _HPIPM_MU0 = 0.1      #: initial barrier parameter of the RTI QPs (see RtiBacken
 _DIRECT_BOX_ALL = True
 _NO_DUALS = np.zeros(0)  #: the RTI backends keep no duals; a non-None marker makes later calls warm
 _COLD_STEP_TOL = 1e-4  #: cold-start SQP stops when no variable moves more than this (m, rad, N)
+#: intervals off the NMPC grid within which a warm start is the stored plan shifted by whole
+#: intervals (the compiled path, one C call) rather than interpolated (Python). A real-time
+#: tick starts up to a few ms late (rov-bench loop: p99 2.3 ms, 0.05 of a 50 ms interval), and
+#: the look-ahead follows the measured round trip, so its solves were never exactly on the grid
+#: and the service never took the compiled shift (issue 26). The guess only seeds the RTI's
+#: linearisation (the QP starts from the measured x0 and the reference at t), so a quarter
+#: interval costs nothing measurable; a tick later than that (an overrun) interpolates.
+SHIFT_TOL = 0.25
 
 
 class RtiBackend:
@@ -864,13 +872,15 @@ class NMPC:
         return Xs, Us
 
     def _whole_shift(self, t: float) -> int | None:
-        """Intervals from the stored plan's start to ``t`` when that is a whole number (the
-        controller solves on the NMPC grid), else None (no plan, or a fractional shift)."""
+        """Intervals from the stored plan's start to ``t`` when that is within
+        :data:`SHIFT_TOL` of a whole number (the controller solves on the NMPC grid: exactly in
+        the benches and the campaign, within the tick's lateness in real time), else None (no
+        plan, or a fractional shift: the interpolated guess of :meth:`_shifted`)."""
         if self._w is None or self._plan_t is None:
             return None
         s = (t - self._plan_t) / self.cfg.dt
         k = round(s)
-        if s < -1e-9 or abs(s - k) >= 1e-9:
+        if s < -1e-9 or abs(s - k) >= SHIFT_TOL:
             return None
         return int(k)
 

@@ -169,6 +169,22 @@ def _thrusters_after(solves):
     return c, x, t
 
 
+def test_a_tick_a_few_ms_late_still_takes_the_compiled_shift():
+    """Real-time ticks start a little late and the look-ahead follows the round trip, so the
+    service's solves are never exactly on the NMPC grid: within a quarter interval the warm
+    start is the whole-interval shift of the C call; half an interval off, the interpolated
+    Python guess. The late solve's first input is the on-grid one's to a small fraction."""
+    c, x, t = _thrusters_after(5)
+    dt = c.config.nmpc.dt
+    n = c.nmpc
+    assert n._whole_shift(t + 0.003) == 1 and n._whole_shift(t - 0.003) == 1
+    assert n._whole_shift(t + 0.4 * dt) is None and n._whole_shift(t + 0.6 * dt) is None
+    on, _, _ = _thrusters_after(5)        # the same controller, stepped on the grid
+    r_on, r_late = on.step(t, x), c.step(t + 0.003, x)
+    assert r_late.ok and r_on.ok
+    assert np.max(np.abs(r_late.f - r_on.f)) < 0.05 * np.max(np.abs(r_on.f)) + 0.5
+
+
 def test_the_rate_bound_formed_in_c_is_the_python_rule():
     c, x, t = _thrusters_after(5)
     n, d = c.nmpc, c.nmpc.backend.direct

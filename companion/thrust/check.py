@@ -90,6 +90,11 @@ a full gain in runs 389, 599, 886): 17 / 15 feasible, 45 / 46 all, intact naming
 probe at 15 N (``engage.thruster_check_n``): 18 / 23, 52 / 58; at 7.5 N: 17 / 20, 48 / 52;
 ``confirm_s`` 0.15 (the twins' flip that the confirmation was for is now one candidate's):
 15 / 16, 42 / 47.
+``duration_s`` 6 s instead of 3: the dead motor named in 283 / 283 of 336 (267 / 266), but
+for another in 29 / 26 (22 / 16): 17 / 18 feasible, 47 / 48 all. Leaving a vertical motor's
+twin in the plan after a check naming (the pair named 5 for a dead 5 in 133 and 8 in 12 of 168
+NMPC runs): 19 / 17 feasible, 47 / 51 all. The ceiling: the dead motor told at t = 0 (an
+oracle) gives 7 / 9 feasible, 35 / 37 all.
 
 Tried and not kept (full campaign, 1008 runs; feasible failures NMPC / L1 + NMPC of 404, all
 runs of 504, dead motor named for another of 336 each):

@@ -429,14 +429,6 @@ _HPIPM_MU0 = 0.1      #: initial barrier parameter of the RTI QPs (see RtiBacken
 _DIRECT_BOX_ALL = True
 _NO_DUALS = np.zeros(0)  #: the RTI backends keep no duals; a non-None marker makes later calls warm
 _COLD_STEP_TOL = 1e-4  #: cold-start SQP stops when no variable moves more than this (m, rad, N)
-#: intervals off the NMPC grid within which a warm start is the stored plan shifted by whole
-#: intervals (the compiled path, one C call) rather than interpolated (Python). A real-time
-#: tick starts up to a few ms late (rov-bench loop: p99 2.3 ms, 0.05 of a 50 ms interval), and
-#: the look-ahead follows the measured round trip, so its solves were never exactly on the grid
-#: and the service never took the compiled shift (issue 26). The guess only seeds the RTI's
-#: linearisation (the QP starts from the measured x0 and the reference at t), so a quarter
-#: interval costs nothing measurable; a tick later than that (an overrun) interpolates.
-SHIFT_TOL = 0.25
 
 
 class RtiBackend:
@@ -631,28 +623,20 @@ class RtiBackend:
         self._ubz[self._iu_q] = hi
 
     def solve(self, p: np.ndarray, w0: np.ndarray | None, lam_w: np.ndarray | None,
-              lam_g: np.ndarray | None, shift: tuple[np.ndarray, int] | None = None,
+              lam_g: np.ndarray | None, shift: tuple[np.ndarray, float] | None = None,
               rate: bool = False) -> BackendResult:
         """One RTI tick (or a cold start's SQP) from the guess ``w0``, or, with ``shift`` =
-        (plan, k), from the stored plan shifted by k whole intervals (done in C on the direct
-        path; node 0 is always p's x_0). ``rate``: the direct path forms the inputs' rate
-        bounds itself (:class:`companion.control.rti_direct.DirectRti`)."""
+        (plan, k), from the stored plan shifted by k intervals, fractional ones interpolated
+        (done in C: the direct path only; node 0 is always p's x_0). ``rate``: the direct path
+        forms the inputs' rate bounds itself (:class:`companion.control.rti_direct.DirectRti`)."""
         if self.direct is not None:
             return self._solve_direct(p, w0, lam_w, shift, rate)
         if w0 is None:
-            w0 = self._shifted_guess(p, *shift)
+            raise ValueError("a shifted warm start needs the direct path (DirectRti)")
         return self._solve_conic(p, w0, lam_w)
 
-    def _shifted_guess(self, p: np.ndarray, plan: np.ndarray, k: int) -> np.ndarray:
-        N = self.ocp.N
-        X, U = self.ocp.split(plan)
-        kx = np.minimum(np.arange(N + 1) + k, N)
-        X = X[kx]
-        X[0] = p[:NX]
-        return self.ocp.join(X, U[np.minimum(kx[:N], N - 1)])
-
     def _solve_direct(self, p: np.ndarray, w0: np.ndarray | None, lam_w: np.ndarray | None,
-                      shift: tuple[np.ndarray, int] | None, rate: bool = False) -> BackendResult:
+                      shift: tuple[np.ndarray, float] | None, rate: bool = False) -> BackendResult:
         cfg = self.ocp.cfg
         cold = lam_w is None
         iters = cfg.max_iter if cold else cfg.sqp_iterations
@@ -871,18 +855,18 @@ class NMPC:
         Us = U[ku]
         return Xs, Us
 
-    def _whole_shift(self, t: float) -> int | None:
-        """Intervals from the stored plan's start to ``t`` when that is within
-        :data:`SHIFT_TOL` of a whole number (the controller solves on the NMPC grid: exactly in
-        the benches and the campaign, within the tick's lateness in real time), else None (no
-        plan, or a fractional shift: the interpolated guess of :meth:`_shifted`)."""
+    def _plan_shift(self, t: float) -> float | None:
+        """Intervals from the stored plan's start to ``t`` (a whole number when within 1e-9 of
+        one: the controller solves on the NMPC grid in the benches and the campaign; fractional
+        in real time, where a tick starts a few ms late and the look-ahead follows the measured
+        round trip), or None (no plan, or ``t`` before it)."""
         if self._w is None or self._plan_t is None:
             return None
         s = (t - self._plan_t) / self.cfg.dt
         k = round(s)
-        if s < -1e-9 or abs(s - k) >= SHIFT_TOL:
+        if s < -1e-9:
             return None
-        return int(k)
+        return float(k) if abs(s - k) < 1e-9 else s
 
     def fallback(self, t: float) -> np.ndarray | None:
         """The input the last good plan holds at time ``t`` (None if there is none)."""
@@ -903,7 +887,7 @@ class NMPC:
         """:meth:`solve` from the OCP's parameter vector ``p`` = [x0, vec(X_R), vec(u_R),
         u_prev] (:meth:`OCP.params`), e.g. formed by compiled code (the controller's fast path)."""
         N = self.ocp.N
-        k = self._whole_shift(t)
+        k = self._plan_shift(t)
         d = getattr(self.backend, "direct", None)
         if k is not None and d is not None:
             return self._solve_shifted(t, p, k, d)
@@ -941,10 +925,13 @@ class NMPC:
             u = np.minimum(np.maximum(u, lo), hi)  # clip the solver's tolerance overshoot
         return self._result(t, r, u, ok, ms)
 
-    def _solve_shifted(self, t: float, p: np.ndarray, k: int, d: DirectRti) -> NMPCResult:
-        """solve_params from the stored plan shifted by ``k`` whole intervals on the direct
-        path: the shift, the rate bounds and the checks of ``p``, of the solution and of its
-        first input are all in the C call (:class:`companion.control.rti_direct.DirectRti`)."""
+    def _solve_shifted(self, t: float, p: np.ndarray, k: float, d: DirectRti) -> NMPCResult:
+        """solve_params from the stored plan shifted by ``k`` intervals (fractional:
+        interpolated, as :meth:`_shifted`) on the direct path: the shift, the rate bounds and the
+        checks of ``p``, of the solution and of its first input are all in the C call
+        (:class:`companion.control.rti_direct.DirectRti`). Real-time solves are never exactly on
+        the NMPC grid, so before the fractional shift moved into C the service never took this
+        path (issue 26)."""
         t0 = time.perf_counter()
         r = self.backend.solve(p, None, self._lam_w, self._lam_g, (self._w, k),
                                self._rate is not None)

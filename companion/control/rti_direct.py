@@ -7,8 +7,10 @@ three times what HPIPM itself takes (issue 26). :class:`DirectRti` does the same
 one C function, compiled once and cached like the other generated code
 (:func:`companion.codegen.compiled_library`):
 
-1. the guess: the stored plan shifted by a whole number of intervals (last node and input held),
-   node 0 the measured state (or a guess the caller formed, for a fractional shift);
+1. the guess: the stored plan shifted by ``shift`` intervals (the states interpolated linearly
+   between nodes when the shift is fractional, the inputs held per interval, the last node and
+   input held beyond the end: :meth:`companion.control.nmpc.NMPC._shifted`'s rule, the same
+   arithmetic), node 0 the measured state (or a guess the caller formed);
 2. the QP data: the CasADi function of :meth:`DirectRti.data_function`, generated C in the same
    library, which returns the stages as HPIPM takes them (dense ``A_k``, ``B_k``, ``b_k``,
    gradients) instead of one sparse constraint matrix;
@@ -181,14 +183,15 @@ rti_mem* rti_create(int N, int nu, const double* R, const double* Qs, const doub
     return m;
 }
 
-/* one QP of the iteration. shift >= 0: the guess is wprev shifted by that many intervals;
-   shift < 0: wprev is the guess. Node 0 of the guess is x0 = p[0:12]. rate != 0: the inputs'
+/* one QP of the iteration. shift >= 0: the guess is wprev shifted by that many intervals (a
+   fractional shift: the states interpolated between nodes, the input of the interval the node
+   falls in; NMPC._shifted's rule and arithmetic); shift < 0: wprev is the guess. Node 0 of the guess is x0 = p[0:12]. rate != 0: the inputs'
    bounds at node k are the bounds [ulo, uhi] intersected with u_prev +- reach[k] (u_prev the last
    nu entries of p; the bounds win), written to stage_lo / stage_hi; rate == 0: lbz / ubz's.
    The solution goes to wout and its u_0, clipped to node 0's bounds, to u0.
    info = [status, iterations, data ms, HPIPM ms, wout finite, u_0 within node 0's bounds + tol].
    Returns HPIPM's status, or -2 (nothing solved) when p is not finite. */
-int rti_solve(rti_mem* m, int shift, int rate) {
+int rti_solve(rti_mem* m, double shift, int rate) {
     int N = m->N, nu = m->nu, k, i, src;
     double t0 = now_ms();
     for (i = 0; i < m->np; ++i)
@@ -209,11 +212,19 @@ int rti_solve(rti_mem* m, int shift, int rate) {
     double* Ug = gs + NX * (N + 1);
     if (shift >= 0) {
         for (k = 0; k <= N; ++k) {
-            src = k + shift > N ? N : k + shift;
-            memcpy(gs + NX * k, wp + NX * src, NX * sizeof(double));
+            double idx = (double) k + shift, kx = idx > N ? (double) N : idx;
+            int lo = (int) kx, hi = lo + 1 > N ? N : lo + 1;
+            double a = kx - lo;
+            if (a == 0.0) {
+                memcpy(gs + NX * k, wp + NX * lo, NX * sizeof(double));
+            } else {
+                for (i = 0; i < NX; ++i)
+                    gs[NX * k + i] = (1.0 - a) * wp[NX * lo + i] + a * wp[NX * hi + i];
+            }
         }
         for (k = 0; k < N; ++k) {
-            src = k + shift > N - 1 ? N - 1 : k + shift;
+            src = (int) (((double) k + shift) + 1e-9);
+            if (src > N - 1) src = N - 1;
             memcpy(Ug + nu * k, Up + nu * src, nu * sizeof(double));
         }
     } else {
@@ -350,13 +361,14 @@ class DirectRti:
         if not self._mem:
             raise MemoryError("the direct HPIPM solver could not allocate its workspace")
         lib.rti_solve.restype = ctypes.c_int
-        lib.rti_solve.argtypes = [ptr, ctypes.c_int, ctypes.c_int]
+        lib.rti_solve.argtypes = [ptr, ctypes.c_double, ctypes.c_int]
         lib.rti_free.argtypes = [ptr]
         self._solve = lib.rti_solve
         self._free = lib.rti_free
 
-    def __call__(self, shift: int, rate: bool = False) -> int:
-        """One QP from ``wprev`` shifted by ``shift`` intervals (negative: ``wprev`` as it is);
+    def __call__(self, shift: float, rate: bool = False) -> int:
+        """One QP from ``wprev`` shifted by ``shift`` intervals (fractional: interpolated;
+        negative: ``wprev`` as it is);
         the solution in ``wout``, its u_0 clipped in ``u0``; HPIPM's status (0 = solved), or -2
         when ``p`` is not finite. ``rate``: the inputs' bounds from ``ulo``, ``uhi`` and
         ``reach`` around ``p``'s last input (into ``stage_lo`` / ``stage_hi``), else ``lbz`` /

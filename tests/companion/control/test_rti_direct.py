@@ -165,24 +165,34 @@ def _thrusters_after(solves):
         r = c.step(k * cfg.control_dt, x)
         x = np.array(F(x, r.tau, np.zeros(3))).ravel()
     t = ticks * cfg.control_dt
-    assert c.nmpc._rate is not None and c.nmpc._whole_shift(t) == 1
+    assert c.nmpc._rate is not None and c.nmpc._plan_shift(t) == 1.0
     return c, x, t
 
 
-def test_a_tick_a_few_ms_late_still_takes_the_compiled_shift():
+def test_a_tick_off_the_grid_is_shifted_in_c_as_python_interpolates_it():
     """Real-time ticks start a little late and the look-ahead follows the round trip, so the
-    service's solves are never exactly on the NMPC grid: within a quarter interval the warm
-    start is the whole-interval shift of the C call; half an interval off, the interpolated
-    Python guess. The late solve's first input is the on-grid one's to a small fraction."""
+    service's solves are never exactly on the NMPC grid. The C call then interpolates the
+    stored plan as NMPC._shifted does: the same QP solution, bit for bit, as the guess formed
+    in Python and handed to the same call; on the grid it is the whole-interval shift."""
     c, x, t = _thrusters_after(5)
+    n, d = c.nmpc, c.nmpc.backend.direct
     dt = c.config.nmpc.dt
-    n = c.nmpc
-    assert n._whole_shift(t + 0.003) == 1 and n._whole_shift(t - 0.003) == 1
-    assert n._whole_shift(t + 0.4 * dt) is None and n._whole_shift(t + 0.6 * dt) is None
-    on, _, _ = _thrusters_after(5)        # the same controller, stepped on the grid
-    r_on, r_late = on.step(t, x), c.step(t + 0.003, x)
-    assert r_late.ok and r_on.ok
-    assert np.max(np.abs(r_late.f - r_on.f)) < 0.05 * np.max(np.abs(r_on.f)) + 0.5
+    assert n._plan_shift(t) == 1.0 and n._plan_shift(t - 2 * dt) is None
+    stored = n._w.copy()
+    for late in (0.003, 0.4 * dt, 0.6 * dt, 1.5 * dt):
+        k = n._plan_shift(t + late)
+        assert k is not None and abs(k - (1 + late / dt)) < 1e-9
+        d.p[:] = 0.0
+        d.p[:12] = x
+        d.wprev[:] = stored
+        assert d(k, False) == 0
+        in_c = d.wout.copy()
+        X, U = n._shifted(t + late)
+        X[0] = x
+        d.wprev[:] = n.ocp.join(X, U)
+        assert d(-1, False) == 0
+        assert np.array_equal(d.wout, in_c), late
+        assert not np.array_equal(in_c[:12 * 21], stored[:12 * 21])
 
 
 def test_the_rate_bound_formed_in_c_is_the_python_rule():

@@ -94,7 +94,9 @@ probe at 15 N (``engage.thruster_check_n``): 18 / 23, 52 / 58; at 7.5 N: 17 / 20
 for another in 29 / 26 (22 / 16): 17 / 18 feasible, 47 / 48 all. Leaving a vertical motor's
 twin in the plan after a check naming (the pair named 5 for a dead 5 in 133 and 8 in 12 of 168
 NMPC runs): 19 / 17 feasible, 47 / 51 all. The ceiling: the dead motor told at t = 0 (an
-oracle) gives 7 / 9 feasible, 35 / 37 all.
+oracle) gives 7 / 9 feasible, 35 / 37 all. ``window_s`` 1.0: 13 / 16 feasible, 41 / 45 all,
+intact namings 40 / 39 (29 / 30); 1.25: 18 / 20, 47 / 50: the campaign moves by +-4 runs for a
+small change of a knob, so a tuning within that is not evidence either way.
 
 Tried and not kept (full campaign, 1008 runs; feasible failures NMPC / L1 + NMPC of 404, all
 runs of 504, dead motor named for another of 336 each):

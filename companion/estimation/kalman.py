@@ -600,26 +600,24 @@ class KalmanEstimator:
             taus[k] = self._mean_wrench(inp, a, b)
             hs[k] = b - a
 
-    def _propagate(self, s: np.ndarray, P: np.ndarray | None, t0: float, t1: float
-                   ) -> tuple[np.ndarray, np.ndarray | None]:
-        """(s, P) from t0 to t1 under the applied wrenches (P None: the state alone)."""
+    def _propagate(self, s: np.ndarray, t0: float, t1: float) -> np.ndarray:
+        """The state alone from t0 to t1 under the applied wrenches, STEPS_PER_CALL steps a call
+        (the covariance goes with a sample: :meth:`_step`)."""
         segs = self._segments(t0, t1)
-        if P is None:                     # the state alone: STEPS_PER_CALL steps a call
-            fn = self._fn["kf_steps"]
-            taus, hs = fn.args[1].reshape(STEPS_PER_CALL, NU), fn.args[2]   # column-major
-            for c in range(0, len(segs), STEPS_PER_CALL):
-                chunk = segs[c:c + STEPS_PER_CALL]
-                hs[:] = 0.0
-                for k, (a, b, inp) in enumerate(chunk):
-                    taus[k] = self._mean_wrench(inp, a, b)
-                    hs[k] = b - a
-                fn.args[0][:] = s
-                fn()
-                s = fn.res[0].copy()
-            if not np.isfinite(s).all():
-                raise FloatingPointError("estimator propagation diverged")
-            return s, None
-        return self._predicts(s, P, segs)
+        fn = self._fn["kf_steps"]
+        taus, hs = fn.args[1].reshape(STEPS_PER_CALL, NU), fn.args[2]   # column-major
+        for c in range(0, len(segs), STEPS_PER_CALL):
+            chunk = segs[c:c + STEPS_PER_CALL]
+            hs[:] = 0.0
+            for k, (a, b, inp) in enumerate(chunk):
+                taus[k] = self._mean_wrench(inp, a, b)
+                hs[k] = b - a
+            fn.args[0][:] = s
+            fn()
+            s = fn.res[0].copy()
+        if not np.isfinite(s).all():
+            raise FloatingPointError("estimator propagation diverged")
+        return s
 
     def _predicts(self, s: np.ndarray, P: np.ndarray, segs: list) -> tuple[np.ndarray, np.ndarray]:
         """(s, P) over ``segs``, a whole number of FUSE_STEPS steps, FUSE_STEPS a call."""
@@ -843,11 +841,11 @@ class KalmanEstimator:
         if not math.isfinite(self.t) or not math.isfinite(t):
             x = self.s[:NX].copy()
         elif t >= self.t - 1e-9:           # (within a nanosecond: the latest fused sample)
-            x = self._propagate(self.s, None, self.t, max(t, self.t))[0][:NX]
+            x = self._propagate(self.s, self.t, max(t, self.t))[:NX]
         else:
             k = bisect_right([p.t for p in self._posts], t) - 1
             post = self._posts[k] if k >= 0 else None
-            x = (self.s if post is None else self._propagate(post.s, None, post.t, t)[0])[:NX].copy()
+            x = (self.s if post is None else self._propagate(post.s, post.t, t))[:NX].copy()
         x = np.array(x, dtype=float)
         x[5] = float(_wrap(x[5]))
         return x

@@ -185,8 +185,8 @@ rti_mem* rti_create(int N, int nu, const double* R, const double* Qs, const doub
 
 /* one QP of the iteration. shift >= 0: the guess is wprev shifted by that many intervals (a
    fractional shift: the states interpolated between nodes, the input of the interval the node
-   falls in; NMPC._shifted's rule and arithmetic); shift < 0: wprev is the guess. Node 0 of the guess is x0 = p[0:12]. rate != 0: the inputs'
-   bounds at node k are the bounds [ulo, uhi] intersected with u_prev +- reach[k] (u_prev the last
+   falls in; NMPC._shifted's rule and arithmetic); shift < 0: wprev is the guess. Node 0 of the
+   guess is x0 = p[0:12]. rate != 0: the inputs' bounds at node k are the bounds [ulo, uhi] intersected with u_prev +- reach[k] (u_prev the last
    nu entries of p; the bounds win), written to stage_lo / stage_hi; rate == 0: lbz / ubz's.
    The solution goes to wout and its u_0, clipped to node 0's bounds, to u0.
    info = [status, iterations, data ms, HPIPM ms, wout finite, u_0 within node 0's bounds + tol].
@@ -368,11 +368,10 @@ class DirectRti:
 
     def __call__(self, shift: float, rate: bool = False) -> int:
         """One QP from ``wprev`` shifted by ``shift`` intervals (fractional: interpolated;
-        negative: ``wprev`` as it is);
-        the solution in ``wout``, its u_0 clipped in ``u0``; HPIPM's status (0 = solved), or -2
-        when ``p`` is not finite. ``rate``: the inputs' bounds from ``ulo``, ``uhi`` and
-        ``reach`` around ``p``'s last input (into ``stage_lo`` / ``stage_hi``), else ``lbz`` /
-        ``ubz``'s."""
+        negative: ``wprev`` as it is); the solution in ``wout``, its u_0 clipped in ``u0``;
+        HPIPM's status (0 = solved), or -2 when ``p`` is not finite. ``rate``: the inputs'
+        bounds from ``ulo``, ``uhi`` and ``reach`` around ``p``'s last input (into
+        ``stage_lo`` / ``stage_hi``), else ``lbz`` / ``ubz``'s."""
         return self._solve(self._mem, shift, rate)
 
     def __del__(self) -> None:

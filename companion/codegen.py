@@ -234,8 +234,12 @@ class FastCall:
         for i, a in enumerate(self.args):
             self._buf.set_arg(i, memoryview(a))
         # A conic's evaluation consumes its result pointers (CasADi 3.8.2: a second call with
-        # the same binding leaves the outputs untouched), so results are bound per call.
+        # the same binding leaves the outputs untouched), so a conic's results are bound per
+        # call; any other function's (compiled or not) stay bound, bound once here.
         self._res_views = [(i, memoryview(a)) for i, a in enumerate(self.res)]
+        self._rebind = fn.is_a("Conic", True)
+        for i, v in self._res_views:
+            self._buf.set_res(i, v)
 
     def bind_arg(self, i: int, a: np.ndarray) -> None:
         """Read input ``i`` from ``a`` (1-D float64, nnz_in(i) long, kept alive by this)."""
@@ -254,11 +258,13 @@ class FastCall:
                              f"of {self.fn.nnz_out(i)}")
         self.res[i] = a
         self._res_views[i] = (i, memoryview(a))
+        self._buf.set_res(i, self._res_views[i][1])
 
     def __call__(self) -> None:
-        buf = self._buf
-        for i, v in self._res_views:
-            buf.set_res(i, v)
+        if self._rebind:
+            buf = self._buf
+            for i, v in self._res_views:
+                buf.set_res(i, v)
         self._eval()
 
     def stats(self) -> dict:

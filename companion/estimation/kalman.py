@@ -81,6 +81,7 @@ import logging
 import math
 from bisect import bisect_right
 from dataclasses import dataclass, field, fields
+from operator import attrgetter
 from typing import Any
 
 import casadi as ca
@@ -344,6 +345,10 @@ class _Sample:
     rows: np.ndarray         # which of the 6 measurement components are fused
 
 
+#: the time of an input or a posterior (the key their time-ordered lists are searched by)
+_at = attrgetter("t")
+
+
 @dataclass
 class _Post:
     t: float
@@ -510,17 +515,28 @@ class KalmanEstimator:
             return inp.tau
         return inp.tau + (inp.lag0 - inp.tau) * math.exp(-max(t - inp.t, 0.0) / T)
 
-    def _mean_wrench(self, inp: _Input | None, a: float, b: float) -> np.ndarray:
-        """The lagged wrench averaged over [a, b] (no event inside); zero while unknown."""
-        if inp is None or not inp.known:
-            return np.zeros(6)
+    def _mean_wrenches(self, chunk: list[tuple[float, float, _Input | None]], out: np.ndarray) -> None:
+        """The lagged wrench averaged over each step ``[a, b]`` of ``chunk`` (no event inside;
+        at ``a`` for an empty step) into the rows of ``out``; zero while unknown. The steps of
+        one input in one product: ``tau + (lag0 - tau) e`` with ``e`` the lag's mean decay."""
         T = self.tuning.actuator_lag
-        if T <= 0:
-            return inp.tau
-        if b <= a:
-            return self._lagged(inp, a)
-        e = T / (b - a) * (math.exp(-(a - inp.t) / T) - math.exp(-(b - inp.t) / T))
-        return inp.tau + (inp.lag0 - inp.tau) * e
+        n, k = len(chunk), 0
+        while k < n:
+            inp, j = chunk[k][2], k + 1
+            while j < n and chunk[j][2] is inp:
+                j += 1
+            if inp is None or not inp.known:
+                out[k:j] = 0.0
+            elif T <= 0:
+                out[k:j] = inp.tau
+            else:
+                e = np.empty(j - k)
+                for m in range(k, j):
+                    a, b = chunk[m][0], chunk[m][1]
+                    e[m - k] = math.exp(-max(a - inp.t, 0.0) / T) if b <= a else \
+                        T / (b - a) * (math.exp(-(a - inp.t) / T) - math.exp(-(b - inp.t) / T))
+                out[k:j] = inp.tau + np.multiply.outer(e, inp.lag0 - inp.tau)
+            k = j
 
     def on_wrench(self, t_local: float, tau: Any, delay: float = 0.0) -> None:
         """The wrench (6,) the companion commanded at ``t_local`` (saturated, as applied: e.g.
@@ -557,7 +573,7 @@ class KalmanEstimator:
         self._prune()
 
     def _input_at(self, t: float) -> tuple[int, _Input | None]:
-        i = bisect_right([u.t for u in self._inputs], t) - 1
+        i = bisect_right(self._inputs, t, key=_at) - 1
         return i, (self._inputs[i] if i >= 0 else None)
 
     # -- propagation ------------------------------------------------------------------------------
@@ -579,26 +595,27 @@ class KalmanEstimator:
                 inp = self._inputs[i]
         return out
 
-    def _q(self, h: float, inp: _Input | None) -> np.ndarray:
-        """The process noise of a step of ``h`` s under ``inp``: the velocities' and the
-        disturbance's random walks, the velocity noise integrated into the pose (first order)."""
-        rate, cube = self._q_rates[inp is not None and inp.known], self._q_cube
-        return rate * h + cube * h ** 3 / 3
-
     def _fill(self, fn: FastCall, chunk: list[tuple[float, float, _Input | None]]) -> None:
         """The wrench, length and noise of each step of ``chunk`` into ``fn``'s batch inputs
-        (taus, hs, qs: one column per step, column-major)."""
+        (taus, hs, qs: one column per step, column-major). The process noise of a step of ``h``
+        s: the velocities' and the disturbance's random walks (known or unknown wrench), the
+        velocity noise integrated into the pose (first order): ``rate h + cube h^3 / 3``."""
         n = len(chunk)
         taus = fn.args[2].reshape(n, NU)
         qs = fn.args[4].reshape(n, NS)
         hs = fn.args[3]
+        rates = self._q_rates
         for k, (a, b, inp) in enumerate(chunk):
-            q = qs[k]
-            q[:] = self._q(b - a, inp)
-            if inp is not None and inp.jump is not None and a == inp.t:
-                q[6:12] += inp.jump       # the change may act a little earlier or later
-            taus[k] = self._mean_wrench(inp, a, b)
             hs[k] = b - a
+            qs[k] = rates[inp is not None and inp.known]
+        self._mean_wrenches(chunk, taus)
+        # the noise of every step at once
+        h = hs[:n, None]
+        qs *= h
+        qs += self._q_cube * h ** 3 / 3
+        for k, (a, _b, inp) in enumerate(chunk):
+            if inp is not None and inp.jump is not None and a == inp.t:
+                qs[k, 6:12] += inp.jump   # the change may act a little earlier or later
 
     def _propagate(self, s: np.ndarray, t0: float, t1: float) -> np.ndarray:
         """The state alone from t0 to t1 under the applied wrenches, STEPS_PER_CALL steps a call
@@ -609,9 +626,9 @@ class KalmanEstimator:
         for c in range(0, len(segs), STEPS_PER_CALL):
             chunk = segs[c:c + STEPS_PER_CALL]
             hs[:] = 0.0
-            for k, (a, b, inp) in enumerate(chunk):
-                taus[k] = self._mean_wrench(inp, a, b)
+            for k, (a, b, _inp) in enumerate(chunk):
                 hs[k] = b - a
+            self._mean_wrenches(chunk, taus)
             fn.args[0][:] = s
             fn()
             s = fn.res[0].copy()
@@ -750,7 +767,7 @@ class KalmanEstimator:
     def _restore_before(self, t: float) -> list[_Sample] | None:
         """Restore the latest posterior at or before ``t``; return the samples fused after it
         (None: ``t`` is older than the history)."""
-        k = bisect_right([p.t for p in self._posts], t) - 1
+        k = bisect_right(self._posts, t, key=_at) - 1
         if k < 0:
             return None
         post = self._posts[k]
@@ -795,7 +812,7 @@ class KalmanEstimator:
 
     def _prune(self) -> None:
         horizon = self.t - self.tuning.history
-        k = bisect_right([p.t for p in self._posts], horizon) - 1
+        k = bisect_right(self._posts, horizon, key=_at) - 1
         if k > 0:
             del self._posts[:k]
         if self._posts:
@@ -843,7 +860,7 @@ class KalmanEstimator:
         elif t >= self.t - 1e-9:           # (within a nanosecond: the latest fused sample)
             x = self._propagate(self.s, self.t, max(t, self.t))[:NX]
         else:
-            k = bisect_right([p.t for p in self._posts], t) - 1
+            k = bisect_right(self._posts, t, key=_at) - 1
             post = self._posts[k] if k >= 0 else None
             x = (self.s if post is None else self._propagate(post.s, post.t, t))[:NX].copy()
         x = np.array(x, dtype=float)

@@ -131,3 +131,25 @@ def test_fastcall_matches_an_ordinary_call_on_every_call():
         want = qp(h=H, g=g, a=A, lba=0, uba=0, lbx=-ub, ubx=ub)
         assert fc.stats()["success"]
         np.testing.assert_allclose(fc.res[0], np.array(want["x"]).ravel(), atol=1e-7)
+
+
+def test_fastcall_binds_a_compiled_functions_results_once_and_they_follow_every_call():
+    """Any function but a conic keeps its result pointers: FastCall binds them once (a
+    set_res per output per call cost a few microseconds in every filter and controller call),
+    and each call still writes fresh outputs, into arrays bound later too."""
+    import casadi as ca
+    from companion.codegen import FastCall, compiled
+    x = ca.SX.sym("x", 3)
+    fn, _ = compiled(ca.Function("fastcall_bind_probe", [x], [2 * x, ca.sum1(x)]))
+    fc = FastCall(fn)
+    assert not fc._rebind
+    for v in ([1.0, 2.0, 3.0], [4.0, -5.0, 6.0], [0.5, 0.0, -1.0]):
+        fc.args[0][:] = v
+        fc()
+        np.testing.assert_array_equal(fc.res[0], 2 * np.array(v))
+        assert fc.res[1][0] == sum(v)
+    later = np.zeros(1)
+    fc.bind_res(1, later)
+    fc.args[0][:] = [7.0, 8.0, 9.0]
+    fc()
+    assert later[0] == 24.0 and fc.res[0][2] == 18.0

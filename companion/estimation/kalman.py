@@ -605,14 +605,17 @@ class KalmanEstimator:
         qs = fn.args[4].reshape(n, NS)
         hs = fn.args[3]
         rates = self._q_rates
+        # h^3 by libm's pow, step by step: numpy's SIMD power differs in the last bit (AVX-512:
+        # 5 % of values), which moved three campaign rows
+        cubes = np.empty((n, 1))
         for k, (a, b, inp) in enumerate(chunk):
-            hs[k] = b - a
+            hs[k] = h = b - a
+            cubes[k] = h ** 3
             qs[k] = rates[inp is not None and inp.known]
         self._mean_wrenches(chunk, taus)
         # the noise of every step at once
-        h = hs[:n, None]
-        qs *= h
-        qs += self._q_cube * h ** 3 / 3
+        qs *= hs[:n, None]
+        qs += self._q_cube * cubes / 3
         for k, (a, _b, inp) in enumerate(chunk):
             if inp is not None and inp.jump is not None and a == inp.t:
                 qs[k, 6:12] += inp.jump   # the change may act a little earlier or later

@@ -547,6 +547,43 @@ def test_one_fusing_call_is_its_steps_and_its_update_exactly(vehicle):
                 assert np.array_equal(np.array(w), np.array(g)), (kind, n)
 
 
+def test_each_steps_noise_and_mean_wrench_are_the_scalar_formulas_to_the_bit(vehicle):
+    """The batch inputs of one call, filled a call at a time, are per step ``rate h + cube
+    h^3 / 3`` (the walk densities of a known or an unknown wrench) and the lagged wrench's
+    mean ``tau + (lag0 - tau) e``, exactly as computed one step at a time with Python floats:
+    steps whose h^3 numpy's SIMD power rounds otherwise are among them (a last-bit change
+    moved campaign rows)."""
+    import companion.estimation.kalman as K
+    kf = KalmanEstimator(vehicle)
+    kf.compile()
+    T = kf.tuning.actuator_lag
+    assert T > 0
+    rng = np.random.default_rng(7)
+    hs = rng.uniform(0.001, 0.02, 4000)
+    odd = [h for h in hs if float(np.power(np.array([h]), 3)[0]) != h ** 3]
+    chosen = (odd + list(hs))[:FUSE_STEPS]
+    known = K._Input(0.0, rng.normal(0, 20, 6), rng.normal(0, 20, 6), True)
+    unknown = K._Input(0.0, np.zeros(6), np.zeros(6), False)
+    for inp in (known, unknown):
+        a, chunk = 0.013, []
+        for h in chosen:
+            chunk.append((a, a + h, inp))
+            a += h
+        fn = kf._fn[f"kf_fuse_attitude{FUSE_STEPS}"]
+        kf._fill(fn, chunk)
+        qs = fn.args[4].reshape(FUSE_STEPS, NS)
+        taus = fn.args[2].reshape(FUSE_STEPS, 6)
+        for k, (a, b, _) in enumerate(chunk):
+            h = b - a
+            assert fn.args[3][k] == h
+            assert np.array_equal(qs[k], kf._q_rates[inp.known] * h + kf._q_cube * h ** 3 / 3)
+            want = np.zeros(6)
+            if inp.known:
+                e = T / h * (math.exp(-(a - inp.t) / T) - math.exp(-(b - inp.t) / T))
+                want = inp.tau + (inp.lag0 - inp.tau) * e
+            assert np.array_equal(taus[k], want)
+
+
 def test_tick_batch_keeps_the_latest_attitude_every_new_fix_and_the_latest_repeat():
     batch = TickBatch()
     fix1 = np.array([1.0, 2.0, 3.0, 0.1, 0.2, 0.0])

@@ -101,6 +101,10 @@ small change of a knob, so a tuning within that is not evidence either way.
 Tried and not kept (full campaign, 1008 runs; feasible failures NMPC / L1 + NMPC of 404, all
 runs of 504, dead motor named for another of 336 each):
 
+- the plan kept ``A sum_g |V_jg|`` inside each thrust's range on both sides while the check
+  runs, so that the probe is never scaled down (in run 690, motor 5 dead in 0.78 m/s, the plan
+  saturated and the probe's scale was 0 on about half the ticks of the lock-in): 18 / 19
+  feasible, 51 / 54 all, 26 / 21 named for another, the dead motor named right 267 / 259;
 - no confirmation: 21 / 21 feasible, 51 / 56 all, 23 / 20 named for another (the watch alone:
   27 / 21, 74 / 69, 16 / 6): fewer failures, but a dead 5 taken for 8 three times as often;
 - the forces' lag behind the probe within -45..160 deg to tell the pairs apart: 41 / 39

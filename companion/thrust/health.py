@@ -88,19 +88,22 @@ the rest.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
+import casadi as ca
 import numpy as np
 
+from companion.codegen import FastCall, compiled
 from companion.thrust.allocation import Allocator
 from companion.thrust.thrusters import ThrusterConfig
 
 __all__ = ["FILTER_RESPONSE_S", "HealthConfig", "ThrusterFailure", "ThrusterHealth", "column_fits",
-           "diagonal_twin", "left_out", "pushes_vertically", "replan_allocator"]
+           "fits_function", "diagonal_twin", "left_out", "pushes_vertically", "replan_allocator"]
 
 log = logging.getLogger(__name__)
 
@@ -198,6 +201,42 @@ def column_fits(y: np.ndarray, F: np.ndarray, B: np.ndarray, w: np.ndarray
     return a, r2, np.sqrt(explained / n)
 
 
+def fits_function(B: Any, w: Any, rows: int) -> ca.Function:
+    """:func:`column_fits` for windows of ``rows`` rows as one CasADi function of ``(y, F)``
+    (``rows`` x 6 and ``rows`` x m, column-major) to ``(a, R2, E)``, ``B`` and ``w`` built in:
+    compiled (:func:`companion.codegen.compiled`), the watch's fit is one call a tick instead
+    of some twenty numpy operations on small arrays (~0.07 ms; several times that inside the
+    loop). The same sums in another order: equal to :func:`column_fits` to rounding."""
+    B = np.array(B, dtype=float)
+    w = np.array(w, dtype=float).ravel()
+    m, n = B.shape[1], int(rows)
+    BW = B * w[:, None]
+    bb = np.einsum("im,im->m", B, BW)
+    y, F = ca.SX.sym("y", n, 6), ca.SX.sym("F", n, m)
+    zeros = ca.SX.zeros(m, 1)
+    total = ca.sum1(ca.sum2((y * y) @ ca.DM(w)))
+    Z = (y @ ca.DM(BW)) / ca.repmat(ca.DM(np.where(bb > 0.0, bb, 1.0)).T, n, 1)   # (n, m)
+    fm, zm = ca.sum1(F) / n, ca.sum1(Z) / n                              # (1, m)
+    fc = F - ca.repmat(fm, n, 1)
+    sff = ca.sum1(fc * fc)
+    ok = ca.logic_and(ca.DM(bb > 0.0).T, sff > 1e-12 * ca.fmax(1.0, fm * fm) * n)
+    a = ca.if_else(ok, -ca.sum1(fc * (Z - ca.repmat(zm, n, 1))) / ca.if_else(ok, sff, 1.0), 0.0)
+    fit = ca.repmat(zm, n, 1) - ca.repmat(a, n, 1) * fc
+    explained = ca.if_else(ok, ca.sum1(fit * fit) * ca.DM(bb).T, 0.0)
+    judged = ca.logic_and(n >= 3, total > 0.0)
+    r2 = ca.if_else(judged, ca.fmin(ca.fmax(explained / ca.if_else(judged, total, 1.0), 0.0), 1.0), zeros.T)
+    a = ca.if_else(judged, a, zeros.T)
+    e = ca.if_else(judged, ca.sqrt(explained / n), zeros.T)
+    return ca.Function(f"watch_fits_{m}x{n}", [y, F], [a.T, r2.T, e.T], ["y", "F"], ["a", "r2", "e"])
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled_fits(B: tuple, w: tuple, rows: int) -> ca.Function:
+    """:func:`fits_function` compiled, built once per process for a geometry, weighting and
+    window (a watch is made per flight and per re-plan; building the graph took ~0.03 s)."""
+    return compiled(fits_function(np.array(B), np.array(w), rows))[0]
+
+
 class _Rows:
     """The last ``cap`` rows of width ``k``, oldest first, as one contiguous view without a copy:
     each row is written twice, at its slot and ``cap`` slots later, so the window never wraps.
@@ -258,6 +297,7 @@ class ThrusterHealth:
             raise ValueError(f"declared failed motors {bad} do not exist (1..{self.n})")
         self.failures: list[ThrusterFailure] = []
         self._response = 0.0                      # s: the evidence's lag the history was built on
+        self._fits = FastCall(_compiled_fits(tuple(map(tuple, self.B)), tuple(self._w), self._nw))
         self.reset()
 
     def reset(self) -> None:
@@ -337,7 +377,11 @@ class ThrusterHealth:
         # a naming), the window's own mean (a thruster dead from the start, module doc)
         y = d[nb:] - (d[:nb] if nb >= self._nb else d[nb:]).mean(axis=0)
         Fw = F[nb:]
-        a_all, r2_all, e_all = column_fits(y, Fw, self.B, self._w)
+        fits = self._fits               # column_fits, compiled for this window
+        fits.args[0][:] = y.ravel(order="F")
+        fits.args[1][:] = Fw.ravel(order="F")
+        fits()
+        a_all, r2_all, e_all = fits.res
         fits = {j + 1: (float(a_all[j]), float(r2_all[j]), float(e_all[j]))
                 for j in range(self.n) if j + 1 not in self.failed}
         self.last = fits

@@ -55,6 +55,41 @@ def test_column_fits_find_the_column_and_the_gain():
     assert (a[3], r2[3], e[3]) == (0.0, 0.0, 0.0) and r2[0] > 0.99
 
 
+def test_the_compiled_fit_is_column_fits_to_rounding_degenerate_windows_included():
+    """The watch's fit runs as one compiled call (fits_function); over random windows, windows
+    whose deficit is zero and windows where one thruster's thrust never varies, it gives
+    column_fits' a, R2 and E to 1e-12, and the detector built on it the same ``last`` fits."""
+    from companion.codegen import FastCall, compiled
+    from companion.thrust.health import fits_function, wrench_weights
+    w = wrench_weights(0.2)
+    fc = FastCall(compiled(fits_function(B, w, 20))[0])
+    rng = np.random.default_rng(5)
+    for trial in range(300):
+        y = rng.normal(0, 5, (20, 6))
+        f = rng.uniform(-30, 30, (20, 8))
+        if trial % 3 == 0:
+            f[:, trial % 8] = 4.0
+        if trial % 5 == 0:
+            y[:] = 0.0
+        if trial % 4 == 0:
+            j = trial % 8
+            y = -np.outer(f[:, j], B[:, j]) + 0.1 * rng.standard_normal((20, 6))
+        fc.args[0][:] = y.ravel(order="F")
+        fc.args[1][:] = f.ravel(order="F")
+        fc()
+        for want, got in zip(column_fits(y, f, B, w), fc.res):
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    det = ThrusterHealth(B, PERIOD)
+    for k in range(60):
+        det.update(k * PERIOD, rng.normal(0, 3, 6), rng.uniform(-20, 20, 8), rng.normal(0, 3, 6))
+    d, F = det._d.view(), det._f.view()
+    nb = len(d) - det._nw
+    y = d[nb:] - (d[:nb] if nb >= det._nb else d[nb:]).mean(axis=0)
+    a, r2, e = column_fits(y, F[nb:], B, det._w)
+    for m, (am, r2m, em) in det.last.items():
+        assert (am, r2m, em) == pytest.approx((a[m - 1], r2[m - 1], e[m - 1]), abs=1e-12)
+
+
 def _one_dominant(cfg, dead):
     """Motor 5 commanded 30 N, the seven others 8 N at their own frequencies; the evidence is the
     environment plus either a dead ``dead`` or (None) every thruster giving 70 % less, a model

@@ -105,6 +105,12 @@ runs of 504, dead motor named for another of 336 each):
   runs, so that the probe is never scaled down (in run 690, motor 5 dead in 0.78 m/s, the plan
   saturated and the probe's scale was 0 on about half the ticks of the lock-in): 18 / 19
   feasible, 51 / 54 all, 26 / 21 named for another, the dead motor named right 267 / 259;
+- confirmation on ``confirm_s`` of the last ``2 confirm_s`` of ticks instead of consecutive
+  ones (one tick that disagrees no longer restarts it): 16 / 14 feasible, 43 / 44 all, 23 / 17
+  named for another: the same as the defaults;
+- the check lasting until it has probed ``duration_s`` at full amplitude (saturation scales
+  the probe down), within twice that: 17 / 17 feasible, 47 / 48 all, 27 / 18 named for
+  another (the dead motor named right 269 / 270, a healthy one in 31 / 30 intact runs);
 - no confirmation: 21 / 21 feasible, 51 / 56 all, 23 / 20 named for another (the watch alone:
   27 / 21, 74 / 69, 16 / 6): fewer failures, but a dead 5 taken for 8 three times as often;
 - the forces' lag behind the probe within -45..160 deg to tell the pairs apart: 41 / 39

@@ -35,6 +35,7 @@ from companion.service.refusal import PreflightHold
 from companion.service.session import VehicleSession, disarm_cause
 from companion.service.settings import CompanionConfig, build_reference
 from companion.thrust.allocation import Allocator
+from companion.thrust.health import ThrusterHealth
 from companion.thrust.mixer import ChannelMapper
 from companion.thrust.thrusters import load_thrusters
 from companion.ui.console import StatusLine
@@ -143,7 +144,8 @@ class Companion:
 
     # -- the controller ---------------------------------------------------------------------
     def _make_controller(self) -> TrackingController:
-        Allocator(self.thrusters)    # its compiled bounded solve, into the cache before any link opens
+        alloc = Allocator(self.thrusters)  # its compiled bounded solve, into the cache before any link opens
+        ThrusterHealth(alloc.B, self.cfg.period)   # the thruster watch's compiled fit, likewise
         if self.kalman is not None:  # the filter's compiled model, likewise
             self.kalman.compile()
         # the reference is placed at engage time; this one only sizes the controller

@@ -119,3 +119,20 @@ def test_failsafe_disarm_is_reported_as_such(caplog):
 ])
 def test_disarm_cause_from_statustext(texts, want):
     assert want in disarm_cause(texts, now=10.0)
+
+
+@pytest.mark.integration
+def test_prepare_builds_the_thruster_watchs_compiled_fit_before_any_link():
+    """The watch is made at preflight, with a link open; its compiled fit is built (compiled on
+    a first run) by prepare, before any link, so that preflight only finds it."""
+    from companion.service.settings import load_companion_config
+    from companion.thrust import health
+    cfg = load_companion_config("companion.yaml", connect="tcp:127.0.0.1:9")
+    comp = Companion(cfg)
+    health._compiled_fits.cache_clear()
+    comp.prepare()
+    assert comp.link.conn is None                         # nothing was opened
+    built = health._compiled_fits.cache_info()
+    assert built.currsize == 1 and built.misses == 1
+    health.ThrusterHealth(comp.controller.allocator.B, cfg.period)   # what preflight makes
+    assert health._compiled_fits.cache_info().hits == built.hits + 1

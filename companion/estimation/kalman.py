@@ -349,6 +349,12 @@ class _Sample:
 _at = attrgetter("t")
 
 
+def _decay(inp: _Input, t: float, T: float) -> float:
+    """How much of the step from ``inp.lag0`` to ``inp.tau`` is still to come at ``t``: the
+    thrusters' first-order lag ``T`` > 0 from ``inp.t``."""
+    return math.exp(-max(t - inp.t, 0.0) / T)
+
+
 @dataclass
 class _Post:
     t: float
@@ -513,7 +519,7 @@ class KalmanEstimator:
         T = self.tuning.actuator_lag
         if T <= 0:
             return inp.tau
-        return inp.tau + (inp.lag0 - inp.tau) * math.exp(-max(t - inp.t, 0.0) / T)
+        return inp.tau + (inp.lag0 - inp.tau) * _decay(inp, t, T)
 
     def _mean_wrenches(self, chunk: list[tuple[float, float, _Input | None]], out: np.ndarray) -> None:
         """The lagged wrench averaged over each step ``[a, b]`` of ``chunk`` (no event inside;
@@ -533,7 +539,7 @@ class KalmanEstimator:
                 e = np.empty(j - k)
                 for m in range(k, j):
                     a, b = chunk[m][0], chunk[m][1]
-                    e[m - k] = math.exp(-max(a - inp.t, 0.0) / T) if b <= a else \
+                    e[m - k] = _decay(inp, a, T) if b <= a else \
                         T / (b - a) * (math.exp(-(a - inp.t) / T) - math.exp(-(b - inp.t) / T))
                 out[k:j] = inp.tau + np.multiply.outer(e, inp.lag0 - inp.tau)
             k = j

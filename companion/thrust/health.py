@@ -233,7 +233,8 @@ def fits_function(B: Any, w: Any, rows: int) -> ca.Function:
 @functools.lru_cache(maxsize=16)
 def _compiled_fits(B: tuple, w: tuple, rows: int) -> ca.Function:
     """:func:`fits_function` compiled, built once per process for a geometry, weighting and
-    window (a watch is made per flight and per re-plan; building the graph took ~0.03 s)."""
+    window (a watch is made at every preflight, and per run in the campaign; building the graph
+    took ~0.03 s)."""
     return compiled(fits_function(np.array(B), np.array(w), rows))[0]
 
 
@@ -377,11 +378,11 @@ class ThrusterHealth:
         # a naming), the window's own mean (a thruster dead from the start, module doc)
         y = d[nb:] - (d[:nb] if nb >= self._nb else d[nb:]).mean(axis=0)
         Fw = F[nb:]
-        fits = self._fits               # column_fits, compiled for this window
-        fits.args[0][:] = y.ravel(order="F")
-        fits.args[1][:] = Fw.ravel(order="F")
-        fits()
-        a_all, r2_all, e_all = fits.res
+        call = self._fits               # column_fits, compiled for this window
+        call.args[0][:] = y.ravel(order="F")
+        call.args[1][:] = Fw.ravel(order="F")
+        call()
+        a_all, r2_all, e_all = call.res
         fits = {j + 1: (float(a_all[j]), float(r2_all[j]), float(e_all[j]))
                 for j in range(self.n) if j + 1 not in self.failed}
         self.last = fits

@@ -213,7 +213,7 @@ def run_service(args: argparse.Namespace) -> int:
         return mode not in (Mode.ACTIVE, Mode.RELEASING) and not (
             companion.output is not None and companion.output.in_passthrough and companion.link.is_open)
 
-    loop = RateLoop(cfg.period, tick, should_stop=should_stop)
+    loop = RateLoop(cfg.period, tick, should_stop=should_stop, between=companion.between_ticks)
     notifier.ready()
     notifier.status(f"waiting for the autopilot on {cfg.connect}")
     log.info("connecting to %s at %.0f Hz, output %s, engage %s", cfg.connect, cfg.rate_hz, cfg.output,

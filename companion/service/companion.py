@@ -47,6 +47,9 @@ __all__ = ["Companion", "TickReport", "Counters", "MissionRefused", "disarm_caus
 
 log = logging.getLogger("companion.service")
 
+#: s that the handling of frames between ticks leaves free before the next tick's deadline
+BETWEEN_GUARD_S = 0.001
+
 
 def at_rate(ctrl: ControllerConfig, period: float) -> ControllerConfig:
     """The controller preset run at the companion's tick ``period`` (L1 at the tick).
@@ -113,6 +116,8 @@ class Companion:
         self._blocked_last_tick = False
         self._build_error_said = False
         self.handed_off = False      # outputs in passthrough, vehicle unverifiable: we say nothing
+        self._between_error: Exception | None = None   # raised by the next tick (between_ticks)
+        self.between_ms = 0.0        # ms spent handling frames since the last tick began
 
     # -- the parts, by the names the loop, the benches and the tests use ---------------------
     link = _delegate("session", "link")
@@ -232,6 +237,29 @@ class Companion:
                     log.exception("could not send neutral")
             return TickReport(now, self.supervisor.mode, pwm=pwm)
 
+    def between_ticks(self, deadline: float) -> None:
+        """Handle the frames read so far, just before the tick due at ``deadline`` (the
+        loop's ``between``, companion.service.loop; ``deadline`` on :attr:`clock`): what the
+        tick's poll would handle at its start, in the same order, by the same code, stamped
+        with the time it was handled. It stops :data:`BETWEEN_GUARD_S` before the deadline
+        (whatever is left waits for the tick's poll) and reads nothing more from the socket. An
+        exception is kept and raised at the next tick's poll, so that the tick's one error path
+        holds neutral and releases."""
+        if self._between_error is not None:
+            return
+        t0 = time.perf_counter()
+        now = self.clock()
+        # simulated time (lockstep): no wall-clock budget decides what is handled where
+        budget = min(self.link.poll_budget_s, deadline - now - BETWEEN_GUARD_S) \
+            if self.wall_budget else math.inf
+        if budget <= 0.0:
+            return
+        try:
+            self.session.poll(now, between=budget)
+        except Exception as exc:  # raised by the tick, which holds neutral (tick's docstring)
+            self._between_error = exc
+        self.between_ms += (time.perf_counter() - t0) * 1e3
+
     def _inputs(self, now: float, x: np.ndarray):
         inputs = self.engage_gates.inputs(now, x, stop_requested=self.stop_requested)
         inputs.operator_release = self._release_pressed
@@ -296,6 +324,10 @@ class Companion:
             self.counters.reconnects = session.reconnects
             if self.output is not None:
                 self.output.forget_link()
+        report_between, self.between_ms = self.between_ms, 0.0
+        if self._between_error is not None:
+            exc, self._between_error = self._between_error, None
+            raise exc
         session.poll(now)
         self.topside.update(now, self.link.gcs_heartbeats)
         session.watch_arming(now)
@@ -362,6 +394,9 @@ class Companion:
         if report.mode is not Mode.RELEASING:
             self.release.active = False
         session.heartbeat_rate(report.mode in (Mode.ACTIVE, Mode.RELEASING))
+        # what arrives before the next tick is handled in this tick's mode (between_ticks)
+        self.gates.active = session.active = sup.mode is Mode.ACTIVE
+        report.between_ms = report_between
         t_end = time.perf_counter()
         report.tick_ms = (t_end - t_start) * 1e3
         rtt = self.link.rtt_median_s

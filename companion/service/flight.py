@@ -64,6 +64,7 @@ class TickReport:
     telemetry_age_ms: float | None = None  # age of the older source, by the vehicle's clock
     mission_item: str | None = None        # autopilot / lawnmower: the item in progress
     phases_ms: dict[str, float] = field(default_factory=dict)   # the tick's split, TICK_PHASES
+    between_ms: float = 0.0                # ms of frames handled just before this tick (between_ticks)
 
 
 #: the parts of a tick (TickReport.phases_ms, ms): MAVLink in and the link's housekeeping; the

@@ -9,7 +9,15 @@ Between ticks the loop waits in :func:`companion.vehicle.link.sleep_reading` by 
 that reads the MAVLink links of its thread as their bytes arrive, each read stamped with the
 link's clock, so that a TIMESYNC answer is timed when it arrived rather than at the next tick
 (the round trip was rounded up to the 50 ms tick before: 100 ms measured for 35 ms each way).
-A ``sleep`` passed in (a fake clock's) replaces it.
+With ``between`` (the companion's :meth:`~companion.service.companion.Companion.between_ticks`)
+the loop wakes once more, :func:`lead` before each deadline, and has the frames read so far
+decoded and handled then; the tick finds its telemetry already read and spends its time on
+the state, the checks and the command (issue 26: decoding and judging the ~9 frames of a 20 Hz
+tick took ~1 ms of its ~3.4 ms). The work is the same, in one batch as before, just before the
+tick rather than inside it, so the tick also starts with the interpreter's caches warm; what
+arrives in the last :func:`lead` is handled by the tick's own poll. (Handling each frame at
+its arrival instead, in :func:`~companion.vehicle.link.sleep_reading`, was measured and not
+kept: the tick as short, but ~9 cold wakes a tick cost 1.4 ms against 1.0 ms in one batch.)
 """
 
 from __future__ import annotations
@@ -23,9 +31,15 @@ import numpy as np
 
 from companion.vehicle.link import sleep_reading
 
-__all__ = ["RateLoop", "LoopStats"]
+__all__ = ["RateLoop", "LoopStats", "lead"]
 
 log = logging.getLogger(__name__)
+
+
+def lead(period: float) -> float:
+    """s before a tick's deadline that the loop's ``between`` runs: 5 ms, at most a quarter of
+    the period (at the shipped 20 Hz about one frame of the ~180 a second arrives after it)."""
+    return min(0.005, period / 4.0)
 
 
 class LoopStats:
@@ -67,18 +81,22 @@ class LoopStats:
 class RateLoop:
     """Call ``tick(now)`` every ``period`` seconds until ``should_stop()`` or ``max_ticks``;
     ``sleep(seconds)`` waits for the next deadline (default: reading the thread's links);
-    :attr:`stats` keeps the timing of the last ``keep`` ticks (:class:`LoopStats`)."""
+    ``between(deadline)`` is called :func:`lead` before each deadline (module doc; ``deadline``
+    on ``clock``); :attr:`stats` keeps the timing of the last ``keep`` ticks (:class:`LoopStats`)."""
 
     def __init__(self, period: float, tick: Callable[[float], None], *,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = sleep_reading,
-                 should_stop: Callable[[], bool] = lambda: False, keep: int = 12_000) -> None:
+                 should_stop: Callable[[], bool] = lambda: False, keep: int = 12_000,
+                 between: Callable[[float], None] | None = None) -> None:
         if not period > 0:
             raise ValueError(f"loop period must be > 0, got {period}")
         self.period = period
         self.tick = tick
         self.clock = clock
         self.sleep = sleep
+        self.between = between
+        self.lead = lead(period)
         self.should_stop = should_stop
         self.stats = LoopStats(keep)
         self._resync = False
@@ -98,6 +116,10 @@ class RateLoop:
             if max_seconds is not None and deadline - start >= max_seconds:
                 break
             now = self.clock()
+            if self.between is not None and deadline - now > self.lead:
+                self.sleep(deadline - self.lead - now)
+                self.between(deadline)
+                now = self.clock()
             if now < deadline:
                 self.sleep(deadline - now)
                 now = self.clock()

@@ -251,8 +251,15 @@ class VehicleSession:
         self._request_rates()
 
     # -- messages ---------------------------------------------------------------------------
-    def poll(self, now: float) -> None:
-        for msg in self.link.poll(read=self.read_in_tick):
+    def poll(self, now: float, *, between: float | None = None) -> None:
+        """Handle the target's messages waiting now, at ``now``. ``between`` (s, just before a
+        tick: :meth:`~companion.service.companion.Companion.between_ticks`): only the frames
+        the loop's sleep already read, within that budget and with no minimum of frames."""
+        if between is None:
+            msgs = self.link.poll(read=self.read_in_tick)
+        else:
+            msgs = self.link.poll(between, read=False, min_frames=0)
+        for msg in msgs:
             self.handle(msg, now)
 
     def _report_time(self, vehicle_s: float) -> float | None:

@@ -256,6 +256,7 @@ class Link:
         self.last_poll_s = 0.0
         self._rx = bytearray()
         self._rx_pos = 0
+        self._min_frames = MIN_FRAMES_PER_POLL
         self._rx_base = 0                 # stream offset of _rx[0] (bytes read on this connection)
         #: (stream offset just after a read's last byte, the link's clock at that read), oldest first
         self._rx_stamps: deque[tuple[int, float]] = deque()
@@ -404,7 +405,8 @@ class Link:
         return (self.clock() if now is None else now) - self.last_vehicle_heartbeat
 
     # -- receive ---------------------------------------------------------------------------
-    def poll(self, budget_s: float | None = None, *, read: bool = True) -> list[Any]:
+    def poll(self, budget_s: float | None = None, *, read: bool = True,
+             min_frames: int = MIN_FRAMES_PER_POLL) -> list[Any]:
         """Messages from the target vehicle waiting now, oldest first, without blocking.
 
         ``read`` False: only what :meth:`receive` has already read is handled, nothing more is
@@ -415,7 +417,8 @@ class Link:
         Guarantees: reads until the socket is empty (``drained`` True) unless ``budget_s``
         (default ``poll_budget_s``) of wall time is spent first (``drained`` False,
         ``backlog_frames`` an estimate of what waits; it is handled by the next call). At least
-        :data:`MIN_FRAMES_PER_POLL` frames are handled per call. Frames of other systems or
+        ``min_frames`` (:data:`MIN_FRAMES_PER_POLL`) frames are handled per call: progress
+        under load (0 before a tick, where the tick's deadline comes first). Frames of other systems or
         components are never decoded (counted in ``foreign``), except GCS HEARTBEATs
         (``gcs_heartbeats``); PARAM_VALUE and TIMESYNC answers are checked as the module
         docstring says. A broken connection closes the link; a frame that breaks the parser is
@@ -430,6 +433,7 @@ class Link:
         deadline = t0 + (self.poll_budget_s if budget_s is None else budget_s)
         now = self.clock()
         drained = False
+        self._min_frames = min_frames
         while True:
             if not self._handle_buffered(out, now, deadline) or self.conn is None:
                 break           # budget spent, or the link closed while handling a frame
@@ -535,7 +539,7 @@ class Link:
         ts, tc = self.target_system, self.target_component
         try:
             while i < n:
-                if self.last_poll_frames >= MIN_FRAMES_PER_POLL and time.perf_counter() > deadline:
+                if self.last_poll_frames >= self._min_frames and time.perf_counter() > deadline:
                     return False
                 magic = buf[i]
                 if magic == _MAGIC_V2:

@@ -10,7 +10,8 @@ That gives two per-core ratios, Pi 4 time over this machine's time::
     r_c  = (c_s / steps)      / (C time per step here)
 
 The tick measured by ``rov-bench loop`` (its JSON: ``tick_call_ms``, the whole call that
-holds the loop's thread, Rerun and the page's snapshot included) is then split into its compiled part, the
+holds the loop's thread, Rerun and the page's snapshot included, plus ``between_ms``, the
+frames handled just before it, median with median and p99 with p99) is then split into its compiled part, the
 controller's solve (``solve_ms``: generated C and HPIPM), and the rest, which is interpreted
 (MAVLink parse, filter, checks, reference, output). Each part is scaled by its own ratio::
 
@@ -240,7 +241,10 @@ def estimate(loop: dict, r_py: float, r_c: float) -> dict:
     key = "tick_call_ms" if "tick_call_ms" in loop else "tick_ms"
     out: dict = {"tick_key": key}
     for stat in ("median", "p99"):
-        tick = part(key, stat)
+        # the frames handled just before the tick (companion.service.loop) hold the same thread
+        between = part("between_ms", stat) if "between_ms" in loop else 0.0
+        tick = part(key, stat) + between
+        out[f"{stat}_between_ms"] = between
         solve = min(part("solve_ms", stat), tick)
         out[f"{stat}_ms"] = (tick - solve) * r_py + solve * r_c
         out[f"{stat}_interpreted_ms"], out[f"{stat}_compiled_ms"] = tick - solve, solve

@@ -34,6 +34,10 @@ HELP = "real-time loop jitter, overruns and telemetry -> override latency agains
 PAGE_TARGETS_MS = {"median": 0.3, "p99": 1.0}
 
 
+#: ``--frames``: where the frames are handled (the service's way first)
+FRAMES = ("between", "tick")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from companion.ui import cliargs
     from sitl.world.disturbances import condition_names
@@ -56,6 +60,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "prints the tick's difference (default 2; 0: never the page)")
     p.add_argument("--segment", type=cliargs.positive_float, default=5.0, metavar="S",
                    help="seconds of each page-on and page-off segment (default 5)")
+    p.add_argument("--frames", default="between", choices=FRAMES, metavar="WHERE",
+                   help="where MAVLink frames are decoded and handled: between (those read by "
+                        "5 ms before the tick, just before it: the service's) or tick (all at the "
+                        "tick's start, the peer to compare with; default between)")
     p.add_argument("--json", type=cliargs.output_file, default="out/bench/loop.json", metavar="FILE",
                    help="write the results here (default out/bench/loop.json)")
 
@@ -318,7 +326,7 @@ def run(args: argparse.Namespace) -> int:
             for p in ("off", "on")}
         inside = Column(cap)        # the web thread's CPU time inside each page-on ACTIVE tick
         durations, walls, latency, starts = Column(cap), Column(cap), Column(cap), Column(cap)
-        solve, cpu = Column(cap), Column(cap)
+        solve, cpu, between = Column(cap), Column(cap), Column(cap)
         active_since: list[float] = []
         rss: list[tuple[float, float]] = []       # (s since engage, MB), once a second ACTIVE
         phases: dict[str, Column] = {k: Column(cap) for k in TICK_PHASES}
@@ -365,6 +373,7 @@ def run(args: argparse.Namespace) -> int:
                         phases[k].append(rep.phases_ms.get(k, 0.0))
                     walls.append(wall_ms)
                     cpu.append(cpu_ms)
+                    between.append(rep.between_ms)
                     if rep.result is not None and rep.result.solved:
                         solve.append(rep.result.solve_ms)
                     if now - active_since[0] >= args.duration:
@@ -373,7 +382,8 @@ def run(args: argparse.Namespace) -> int:
             def should_stop() -> bool:
                 return comp.stop_requested and comp.supervisor.mode not in (Mode.ACTIVE, Mode.RELEASING)
 
-            loop = RateLoop(cfg.period, tick, should_stop=should_stop, keep=cap)
+            loop = RateLoop(cfg.period, tick, should_stop=should_stop, keep=cap,
+                            between=comp.between_ticks if args.frames == "between" else None)
             loop.run(max_seconds=args.duration + 60)
             comp.shutdown()
         if page is not None:
@@ -390,6 +400,9 @@ def run(args: argparse.Namespace) -> int:
         "tick_ms": _stats(durations.values()),
         "tick_call_ms": _stats(walls.values()),     # the whole Companion.tick, the page's snapshot included
         "tick_cpu_ms": _stats(cpu.values()),
+        "frames": args.frames,
+        # the frames handled just before each tick (--frames between), outside the tick
+        "between_ms": _stats(between.values()),
         "idle_sleep_lateness_ms": _stats(idle),
         "latency_ms": _stats(latency.values()),
         "solve_ms": _stats(solve.values()),
@@ -408,9 +421,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"rov-bench loop: {result['ticks']} ticks ACTIVE at {cfg.rate_hz:g} Hz ({result['preset']}, "
           f"{result['solver']}), overruns {result['overruns']}")
     for key in ("idle_sleep_lateness_ms", "start_lateness_ms", "interval_ms", "tick_ms", "tick_call_ms",
-                "tick_cpu_ms", "latency_ms", "solve_ms"):
+                "tick_cpu_ms", "between_ms", "latency_ms", "solve_ms"):
         s = result[key]
         print(f"  {key:18s} median {s['median']:8.3f}  p99 {s['p99']:8.3f}  max {s['max']:8.3f}")
+    if args.frames == "between":
+        print("  (between_ms: the frames read by 5 ms before each tick, handled just before it, "
+              "outside tick_ms; the loop's thread spends tick_call_ms + between_ms a period)")
     ph = result["phases_ms"]
     print("  the tick's split (ms; tick_ms is link + state + checks + controller + output, minus the "
           "state's wrench input; tick_call_ms adds rerun and publish):")

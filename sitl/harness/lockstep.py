@@ -11,6 +11,10 @@ ticks (:func:`companion.vehicle.link.sleep_reading`), so that a message is stamp
 simulated time it arrived at, to one physics step (2.5 ms at 400 Hz), and a TIMESYNC round trip
 is the link's, not rounded up to the tick.
 
+As in the service's loop, the frames read so far are handled once more just before each tick
+(:func:`advance_to_tick`: :meth:`~companion.service.companion.Companion.between_ticks` at
+:func:`companion.service.loop.lead` before it, at that simulated time).
+
 The tick itself reads nothing (``VehicleSession.read_in_tick`` False), and its poll has no
 wall-clock budget (an injected clock). The emulator's thread answers and greets while time
 stands still (a new client's HEARTBEAT, a COMMAND_ACK, a routed GCS message), at whatever moment
@@ -32,12 +36,14 @@ import numpy as np
 from companion.estimation.kalman import KalmanTuning
 from companion.safety.supervisor import Mode
 from companion.service.companion import Companion, TickReport
+from companion.service.loop import lead as loop_lead
 from companion.vehicle.ardusub import GUIDED, motor_function, passthrough_function
 from companion.service.settings import load_companion_config
 from sitl.emulator.core import Emulator
 from sitl.harness.clients import MavClient, heartbeat_each_second, running_emulator, sign_like_the_vehicle
 
-__all__ = ["Flight", "flight", "engage_by_pilot", "advance_reading", "lockstep_companion", "DEEP_START"]
+__all__ = ["Flight", "flight", "engage_by_pilot", "advance_reading", "advance_to_tick",
+           "lockstep_companion", "DEEP_START"]
 
 #: where test flights start unless told otherwise: 12 m deep, so that the default mission (the
 #: sine, 10 m up and down) passes the companion's check against the water
@@ -56,6 +62,18 @@ def advance_reading(emu: Emulator, link: Any, seconds: float,
         if link.is_open:
             link.receive()
     return emu.time
+
+
+def advance_to_tick(emu: Emulator, comp: Companion, period: float,
+                    after_step: Callable[[], None] | None = None) -> float:
+    """Advance one control period as the service's loop spends it (companion.service.loop):
+    reading after each physics step (:func:`advance_reading`), with the frames read so far
+    handled :func:`~companion.service.loop.lead` before the tick's time
+    (:meth:`Companion.between_ticks`), at that simulated time. Returns the tick's time."""
+    lead = loop_lead(period)
+    advance_reading(emu, comp.link, period - lead, after_step)
+    comp.between_ticks(emu.time + lead)
+    return advance_reading(emu, comp.link, lead, after_step)
 
 
 def lockstep_companion(cfg: Any, emu: Emulator, *, engage_now: bool = False) -> Companion:
@@ -89,8 +107,7 @@ class Flight:
         rep = None
         for _ in range(n):
             self._topside_sends()
-            advance_reading(self.emu, self.companion.link, self.period)
-            rep = self.companion.tick(self.emu.time)
+            rep = self.companion.tick(advance_to_tick(self.emu, self.companion, self.period))
             self.reports.append(rep)
             self.thruster_pwm.append(self.emu.snapshot().thruster_pwm.copy())
             self.times.append(self.emu.time)

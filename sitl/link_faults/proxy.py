@@ -877,7 +877,8 @@ class ProxiedFlight:
     (direct). Each step waits (bounded) until the proxy has passed on every byte either side
     wrote, so that lockstep stays deterministic with a zero-delay proxy; as in the plain flight,
     the period advances one physics step at a time, the link reading what arrived after each
-    (:func:`sitl.harness.lockstep.advance_reading`; the wait is then for the emulator's bytes).
+    and the frames handled just before the tick as the service's loop does
+    (:func:`sitl.harness.lockstep.advance_to_tick`; the wait is then for the emulator's bytes).
     """
 
     emu: Any
@@ -907,14 +908,13 @@ class ProxiedFlight:
 
     def step(self, n: int = 1) -> Any:
         from sitl.harness.clients import heartbeat_each_second
-        from sitl.harness.lockstep import advance_reading
+        from sitl.harness.lockstep import advance_to_tick
 
         rep = None
         for _ in range(n):
             if self.topside_alive:
                 heartbeat_each_second(self.topside, self.emu.time, self.period)
-            advance_reading(self.emu, self.companion.link, self.period, self.sync)
-            rep = self.companion.tick(self.emu.time)
+            rep = self.companion.tick(advance_to_tick(self.emu, self.companion, self.period, self.sync))
             self.sync()
             self.reports.append(rep)
             self.thruster_pwm.append(self.emu.snapshot().thruster_pwm.copy())

@@ -479,3 +479,55 @@ def test_an_ardusub_reboot_mid_flight_gives_the_pilot_the_motors_and_a_fresh_eng
         assert f.companion.supervisor.mode is Mode.ACTIVE, f.companion.supervisor.transitions[-3:]
         assert not all_neutral(f.thruster_pwm[-1])
         assert f.position_errors()[-20:].mean() < 0.3
+
+
+@pytest.mark.integration
+def test_frames_handled_just_before_the_tick_are_the_ticks_telemetry():
+    """companion.service.loop: the frames read by lead(period) before a tick are handled
+    then (between_ticks), at that time, and once; the tick's own poll takes what came after."""
+    from companion.service.loop import lead
+    from sitl.harness.lockstep import advance_reading
+
+    with flight() as f:
+        engage(f)
+        comp, link, period = f.companion, f.companion.link, f.period
+        advance_reading(f.emu, link, period - lead(period))
+        before, att = link.received, comp.gates.att.accepted
+        comp.between_ticks(f.emu.time + lead(period))
+        handled = link.received - before
+        assert handled >= 2 and comp.gates.att.accepted > att       # ATTITUDE at 50 Hz among them
+        assert comp.gates.att.last_time == pytest.approx(f.emu.time, abs=1e-9)   # stamped then
+        n_att = comp.gates.att.accepted
+        comp.between_ticks(f.emu.time + lead(period))                  # nothing new: nothing handled
+        assert link.received - before == handled and comp.gates.att.accepted == n_att
+        advance_reading(f.emu, link, lead(period))
+        rep = comp.tick(f.emu.time)
+        assert rep.mode is Mode.ACTIVE and rep.between_ms > 0.0
+        assert comp.gates.att.last_time == pytest.approx(f.emu.time, abs=1e-9)   # the rest, at the tick
+
+
+@pytest.mark.integration
+def test_an_exception_handling_frames_before_the_tick_holds_neutral_at_the_vehicle(monkeypatch):
+    """A handler that raises between ticks is raised by the next tick: its one error path sends
+    neutral, and the vehicle's thrusters are at 1500 the period after, then released."""
+    with flight() as f:
+        engage(f)
+        session = f.companion.session
+        real = session.handle
+        calls = []
+
+        def broken(msg, now):
+            calls.append(now)
+            if len(calls) == 1:
+                raise RuntimeError("handler bug")
+            return real(msg, now)
+
+        monkeypatch.setattr(session, "handle", broken)
+        errors = f.companion.counters.tick_errors
+        rep = f.step()
+        assert calls and f.companion.counters.tick_errors == errors + 1
+        assert rep.pwm is not None and all_neutral(rep.pwm)
+        f.step()
+        assert all_neutral(f.thruster_pwm[-1])                 # at the vehicle
+        f.run_until(lambda r: r.mode is Mode.FAILSAFE, 3.0)
+        assert f.servo_functions() == MOTORS

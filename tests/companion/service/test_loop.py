@@ -94,3 +94,40 @@ def test_the_loop_keeps_the_last_ticks_timing_in_a_fixed_ring_oldest_first():
     assert loop.stats._dur is ring           # the same buffer all along: nothing grows
     with pytest.raises(ValueError):
         RateLoop(0.05, tick, keep=0)
+
+
+def test_between_runs_a_lead_before_each_deadline_and_the_tick_still_starts_on_it():
+    """The frames are handled lead(period) before each tick (companion.service.loop): between
+    gets the tick's deadline, the tick still starts on the deadline, and a tick that ends
+    within the lead of the next deadline leaves the frames to that tick's own poll."""
+    from companion.service.loop import lead
+
+    clock = FakeClock()
+    starts, calls = [], []
+
+    def tick(now):
+        starts.append(now)
+        clock.t += 0.047 if len(starts) == 3 else 0.01   # tick 3 ends 3 ms before the next
+
+    loop = RateLoop(0.05, tick, clock=clock, sleep=clock.sleep,
+                    between=lambda deadline: calls.append((clock.t, deadline)))
+    stats = loop.run(max_ticks=6)
+    assert lead(0.05) == pytest.approx(0.005) and lead(0.01) == pytest.approx(0.0025)
+    assert stats.overruns == 0 and max(stats.start_lateness) < 1e-9
+    t0 = starts[0]
+    # none before the first tick (due at once) nor before the fourth (3 ms left, under the lead)
+    assert [round(d - t0, 9) for _, d in calls] == [0.05, 0.1, 0.2, 0.25]
+    assert all(at == pytest.approx(d - 0.005) for at, d in calls)
+    assert [round(s - t0, 9) for s in starts] == [0.0, 0.05, 0.1, 0.15, 0.2, 0.25]
+
+
+def test_a_sleep_passed_in_without_between_waits_once_per_tick():
+    clock = FakeClock()
+    waits = []
+
+    def sleep(dt):
+        waits.append(dt)
+        clock.sleep(dt)
+
+    RateLoop(0.05, lambda now: None, clock=clock, sleep=sleep).run(max_ticks=4)
+    assert waits == pytest.approx([0.05] * 3)

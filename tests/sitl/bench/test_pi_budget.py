@@ -31,6 +31,11 @@ def test_the_pi_tick_scales_the_interpreted_and_compiled_parts_by_their_own_rati
     assert est["median_ms"] == pytest.approx(3.0 * 6.0 + 1.0 * 5.0)
     assert est["p99_ms"] == pytest.approx(8.0 * 6.0 + 2.0 * 5.0)
     assert est["p99_bound_ms"] == pytest.approx(10.0 * 6.0)
+    # the frames handled just before the tick hold the loop's thread too: interpreted time
+    est = estimate({**loop, "between_ms": {"median": 0.5, "p99": 1.5}}, r_py=6.0, r_c=5.0)
+    assert est["median_ms"] == pytest.approx(3.5 * 6.0 + 1.0 * 5.0)
+    assert est["p99_ms"] == pytest.approx(9.5 * 6.0 + 2.0 * 5.0)
+    assert est["median_between_ms"] == 0.5 and est["p99_bound_ms"] == pytest.approx(11.5 * 6.0)
     # a solve longer than the tick (separate percentiles) is capped at the tick
     est = estimate({"tick_ms": {"median": 1.0, "p99": 1.0}, "solve_ms": {"median": 2.0, "p99": 2.0}}, 6.0, 5.0)
     assert est["median_ms"] == pytest.approx(5.0)

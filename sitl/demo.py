@@ -207,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
                 return companion.stop_requested and companion.supervisor.mode not in (
                     Mode.ACTIVE, Mode.RELEASING)
 
-            loop = RateLoop(cfg.period, tick, should_stop=should_stop)
+            loop = RateLoop(cfg.period, tick, should_stop=should_stop, between=companion.between_ticks)
             loop.run()
             status.close()
             companion.shutdown()

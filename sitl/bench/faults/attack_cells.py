@@ -362,7 +362,8 @@ def run_attack_cell(cell: AttackCell, args: argparse.Namespace) -> AttackResult:
     def should_stop() -> bool:
         return st["phase"] == "end" and (st["frozen"] or comp.supervisor.mode not in (Mode.ACTIVE, Mode.RELEASING))
 
-    loop = RateLoop(cfg.period, tick, should_stop=should_stop)
+    loop = RateLoop(cfg.period, tick, should_stop=should_stop,   # as the service's loop
+                    between=lambda deadline: None if st["frozen"] else comp.between_ticks(deadline))
     try:
         loop.run(max_seconds=cell.pre_s + cell.window_s + 90)
         stop_threads()

@@ -356,7 +356,8 @@ class Flight:
                 return True
             return False
 
-        loop = self.loop = RateLoop(self.cfg.period, tick, should_stop=should_stop)
+        loop = self.loop = RateLoop(self.cfg.period, tick, should_stop=should_stop,  # as the service's
+                                    between=lambda deadline: None if self.frozen else comp.between_ticks(deadline))
         try:
             loop.run(max_seconds=self.max_s)
             if not self.frozen:

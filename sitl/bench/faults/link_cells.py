@@ -228,7 +228,7 @@ def run_cell(cell: Cell, args: argparse.Namespace, flight_s: float) -> Result:
     def should_stop() -> bool:
         return comp.stop_requested and comp.supervisor.mode not in (Mode.ACTIVE, Mode.RELEASING)
 
-    loop = RateLoop(cfg.period, tick, should_stop=should_stop)
+    loop = RateLoop(cfg.period, tick, should_stop=should_stop, between=comp.between_ticks)
     try:
         loop.run(max_seconds=120)
         comp.shutdown()
@@ -562,7 +562,7 @@ def run_degrade_cell(cell: Cell, args: argparse.Namespace) -> Result:
     def should_stop() -> bool:
         return comp.stop_requested and comp.supervisor.mode not in (Mode.ACTIVE, Mode.RELEASING)
 
-    loop = RateLoop(cfg.period, tick, should_stop=should_stop)
+    loop = RateLoop(cfg.period, tick, should_stop=should_stop, between=comp.between_ticks)
     try:
         loop.run(max_seconds=90)
         comp.shutdown()

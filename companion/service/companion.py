@@ -248,6 +248,8 @@ class Companion:
         if self._between_error is not None:
             return
         t0 = time.perf_counter()
+        # as at the tick's start: while engaged nothing re-seeds a source the gates refuse
+        self.gates.active = self.session.active = self.supervisor.mode is Mode.ACTIVE
         now = self.clock()
         # simulated time (lockstep): no wall-clock budget decides what is handled where
         budget = min(self.link.poll_budget_s, deadline - now - BETWEEN_GUARD_S) \
@@ -394,8 +396,6 @@ class Companion:
         if report.mode is not Mode.RELEASING:
             self.release.active = False
         session.heartbeat_rate(report.mode in (Mode.ACTIVE, Mode.RELEASING))
-        # what arrives before the next tick is handled in this tick's mode (between_ticks)
-        self.gates.active = session.active = sup.mode is Mode.ACTIVE
         report.between_ms = report_between
         t_end = time.perf_counter()
         report.tick_ms = (t_end - t_start) * 1e3

@@ -254,12 +254,14 @@ class VehicleSession:
     def poll(self, now: float, *, between: float | None = None) -> None:
         """Handle the target's messages waiting now, at ``now``. ``between`` (s, just before a
         tick: :meth:`~companion.service.companion.Companion.between_ticks`): only the frames
-        the loop's sleep already read, within that budget and with no minimum of frames."""
-        if between is None:
-            msgs = self.link.poll(read=self.read_in_tick)
-        else:
-            msgs = self.link.poll(between, read=False, min_frames=0)
-        for msg in msgs:
+        the loop's sleep already read, decoded and judged one by one within that budget (the
+        rest wait for the tick's poll), with no minimum of frames, and a failed read left for
+        the tick's poll to close the link (as it did before frames were handled early)."""
+        if between is not None:       # each message judged as decoded, all within the budget
+            self.link.poll(between, read=False, min_frames=0, close=False,
+                           handle=lambda msg: self.handle(msg, now))
+            return
+        for msg in self.link.poll(read=self.read_in_tick):
             self.handle(msg, now)
 
     def _report_time(self, vehicle_s: float) -> float | None:

@@ -257,6 +257,7 @@ class Link:
         self._rx = bytearray()
         self._rx_pos = 0
         self._min_frames = MIN_FRAMES_PER_POLL
+        self._handle_now: Callable[[Any], None] | None = None   # poll's ``handle``
         self._rx_base = 0                 # stream offset of _rx[0] (bytes read on this connection)
         #: (stream offset just after a read's last byte, the link's clock at that read), oldest first
         self._rx_stamps: deque[tuple[int, float]] = deque()
@@ -406,7 +407,8 @@ class Link:
 
     # -- receive ---------------------------------------------------------------------------
     def poll(self, budget_s: float | None = None, *, read: bool = True,
-             min_frames: int = MIN_FRAMES_PER_POLL) -> list[Any]:
+             min_frames: int = MIN_FRAMES_PER_POLL, handle: Callable[[Any], None] | None = None,
+             close: bool = True) -> list[Any]:
         """Messages from the target vehicle waiting now, oldest first, without blocking.
 
         ``read`` False: only what :meth:`receive` has already read is handled, nothing more is
@@ -418,7 +420,11 @@ class Link:
         (default ``poll_budget_s``) of wall time is spent first (``drained`` False,
         ``backlog_frames`` an estimate of what waits; it is handled by the next call). At least
         ``min_frames`` (:data:`MIN_FRAMES_PER_POLL`) frames are handled per call: progress
-        under load (0 before a tick, where the tick's deadline comes first). Frames of other systems or
+        under load (0 before a tick, where the tick's deadline comes first). With ``handle``
+        each message goes to it as soon as it is decoded, inside the budget (nothing is
+        returned): what the budget leaves stays undecoded for the next call. ``close`` False:
+        a read that failed since the last poll is left for the next poll to act on (the link
+        stays open until then). Frames of other systems or
         components are never decoded (counted in ``foreign``), except GCS HEARTBEATs
         (``gcs_heartbeats``); PARAM_VALUE and TIMESYNC answers are checked as the module
         docstring says. A broken connection closes the link; a frame that breaks the parser is
@@ -433,11 +439,11 @@ class Link:
         deadline = t0 + (self.poll_budget_s if budget_s is None else budget_s)
         now = self.clock()
         drained = False
-        self._min_frames = min_frames
+        self._min_frames, self._handle_now = min_frames, handle
         while True:
             if not self._handle_buffered(out, now, deadline) or self.conn is None:
                 break           # budget spent, or the link closed while handling a frame
-            data = self._read() if read or self._rx_failed is not None else b""
+            data = self._read() if read or (self._rx_failed is not None and close) else b""
             if data is None:    # closed
                 break
             if not data:
@@ -575,6 +581,10 @@ class Link:
                     if msg is not None:
                         self._arrived = self._arrival(i, now)
                         self._accept(msg, now, out)
+                        if self._handle_now is not None and out:   # (raising: finally below)
+                            for m in out:
+                                self._handle_now(m)
+                            out.clear()
                         if self.conn is None:
                             return True
                     continue

@@ -14,8 +14,8 @@ the loop wakes once more, :func:`lead` before each deadline, and has the frames 
 decoded and handled then; the tick finds its telemetry already read and spends its time on
 the state, the checks and the command (issue 26: decoding and judging the ~9 frames of a 20 Hz
 tick took ~1 ms of its ~3.4 ms). The work is the same, in one batch as before, just before the
-tick rather than inside it, so the tick also starts with the interpreter's caches warm; what
-arrives in the last :func:`lead` is handled by the tick's own poll. (Handling each frame at
+tick rather than inside it (plus a second wake and the tick's own poll, ~0.3 ms a period);
+what arrives in the last :func:`lead` is handled by the tick's own poll. (Handling each frame at
 its arrival instead, in :func:`~companion.vehicle.link.sleep_reading`, was measured and not
 kept: the tick as short, but ~9 cold wakes a tick cost 1.4 ms against 1.0 ms in one batch.)
 """

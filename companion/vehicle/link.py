@@ -256,8 +256,6 @@ class Link:
         self.last_poll_s = 0.0
         self._rx = bytearray()
         self._rx_pos = 0
-        self._min_frames = MIN_FRAMES_PER_POLL
-        self._handle_now: Callable[[Any], None] | None = None   # poll's ``handle``
         self._rx_base = 0                 # stream offset of _rx[0] (bytes read on this connection)
         #: (stream offset just after a read's last byte, the link's clock at that read), oldest first
         self._rx_stamps: deque[tuple[int, float]] = deque()
@@ -439,9 +437,8 @@ class Link:
         deadline = t0 + (self.poll_budget_s if budget_s is None else budget_s)
         now = self.clock()
         drained = False
-        self._min_frames, self._handle_now = min_frames, handle
         while True:
-            if not self._handle_buffered(out, now, deadline) or self.conn is None:
+            if not self._handle_buffered(out, now, deadline, min_frames, handle) or self.conn is None:
                 break           # budget spent, or the link closed while handling a frame
             data = self._read() if read or (self._rx_failed is not None and close) else b""
             if data is None:    # closed
@@ -539,13 +536,15 @@ class Link:
             pass
         return max(1, int(waiting / self._frame_bytes))
 
-    def _handle_buffered(self, out: list[Any], now: float, deadline: float) -> bool:
-        """Handle the complete frames in the receive buffer; False if the budget ran out."""
+    def _handle_buffered(self, out: list[Any], now: float, deadline: float, min_frames: int,
+                         handle: Callable[[Any], None] | None) -> bool:
+        """Handle the complete frames in the receive buffer (:meth:`poll`'s ``min_frames`` and
+        ``handle``); False if the budget ran out."""
         buf, i, n = self._rx, self._rx_pos, len(self._rx)
         ts, tc = self.target_system, self.target_component
         try:
             while i < n:
-                if self.last_poll_frames >= self._min_frames and time.perf_counter() > deadline:
+                if self.last_poll_frames >= min_frames and time.perf_counter() > deadline:
                     return False
                 magic = buf[i]
                 if magic == _MAGIC_V2:
@@ -581,9 +580,9 @@ class Link:
                     if msg is not None:
                         self._arrived = self._arrival(i, now)
                         self._accept(msg, now, out)
-                        if self._handle_now is not None and out:   # (raising: finally below)
+                        if handle is not None and out:   # (raising: finally below)
                             for m in out:
-                                self._handle_now(m)
+                                handle(m)
                             out.clear()
                         if self.conn is None:
                             return True

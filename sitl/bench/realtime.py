@@ -300,7 +300,7 @@ class Column:
 
 def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MAVLINK20", "1")
-    from companion.service.loop import RateLoop
+    from companion.service.loop import RateLoop, lead as loop_lead
     from companion.service.companion import Companion
     from companion.service.flight import TICK_PHASES
     from companion.service.settings import load_companion_config
@@ -425,8 +425,9 @@ def run(args: argparse.Namespace) -> int:
         s = result[key]
         print(f"  {key:18s} median {s['median']:8.3f}  p99 {s['p99']:8.3f}  max {s['max']:8.3f}")
     if args.frames == "between":
-        print("  (between_ms: the frames read by 5 ms before each tick, handled just before it, "
-              "outside tick_ms; the loop's thread spends tick_call_ms + between_ms a period)")
+        print(f"  (between_ms: the frames read by {loop_lead(cfg.period) * 1e3:g} ms before each tick, "
+              "handled just before it, outside tick_ms; the loop's thread spends tick_call_ms + "
+              "between_ms a period)")
     ph = result["phases_ms"]
     print("  the tick's split (ms; tick_ms is link + state + checks + controller + output, minus the "
           "state's wrench input; tick_call_ms adds rerun and publish):")

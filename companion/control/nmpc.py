@@ -429,6 +429,13 @@ _HPIPM_MU0 = 0.1      #: initial barrier parameter of the RTI QPs (see RtiBacken
 _DIRECT_BOX_ALL = True
 _NO_DUALS = np.zeros(0)  #: the RTI backends keep no duals; a non-None marker makes later calls warm
 _COLD_STEP_TOL = 1e-4  #: cold-start SQP stops when no variable moves more than this (m, rad, N)
+#: the cold start's SQP moves its linearisation point this fraction of the way to each QP's
+#: solution (a damped Gauss-Newton step). With full steps, from a start far off the path (4.4 m,
+#: the plan saturated) the iterates swing between the thrust bounds, 90 N a thrust from one QP
+#: to the next, and with the position weight at 25-30 a QP fails (HPIPM status 1-2) within 10
+#: iterations; half steps solve every QP of that start at 20-30. The solve a tick applies is
+#: still the last QP's solution; the warm RTI ticks take one full step as before.
+_COLD_DAMPING = 0.5
 
 
 class RtiBackend:
@@ -673,7 +680,10 @@ class RtiBackend:
                 status = "time budget"
                 break
             if it + 1 < iters:
-                d.wprev[:] = wout
+                if cold and k < 0:     # a damped step (_COLD_DAMPING) from w (d.wprev), unshifted
+                    w += _COLD_DAMPING * (wout - w)
+                else:
+                    d.wprev[:] = wout
                 w, k = d.wprev, -1
         else:
             if cold:
@@ -698,8 +708,9 @@ class RtiBackend:
         t0 = clock() if clock is not None else 0.0
         status, done = "not run", 0
         compiled_ms = 0.0
+        w_lin = w
         for it in range(iters):
-            w_in[:] = w
+            w_in[:] = w_lin
             tc = time.perf_counter()
             dcall()
             qcall()
@@ -711,8 +722,10 @@ class RtiBackend:
                 status = f"QP failed: {st.get('return_status', 'unknown')}"
                 return BackendResult(w, None, None, False, status, done, math.nan)
             w_new = zx[self._z_of_w]
-            step = float(np.max(np.abs(w_new - w))) if cold else 0.0
-            w = w_new
+            step = float(np.max(np.abs(w_new - w_lin))) if cold else 0.0
+            w = w_new        # the last QP's solution: what the solve returns
+            # the next linearisation point: a damped step when cold (_COLD_DAMPING)
+            w_lin = w_lin + _COLD_DAMPING * (w_new - w_lin) if cold else w_new
             status = "RTI step" if not cold else "SQP converged"
             if cold and step < _COLD_STEP_TOL:
                 break

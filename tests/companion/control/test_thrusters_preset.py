@@ -232,3 +232,24 @@ def test_when_the_plan_and_the_l1_do_not_both_fit_the_plan_is_kept_and_the_l1_sc
     assert np.all(r.f >= alloc.lower - 1e-9) and np.all(r.f <= alloc.upper + 1e-9)
     assert np.isclose(r.f, alloc.upper).any() or np.isclose(r.f, alloc.lower).any()
     np.testing.assert_allclose(r.tau, alloc.B @ r.f, atol=1e-9)
+
+
+@pytest.mark.integration
+def test_the_cold_start_from_far_off_the_path_solves_with_a_stiffer_position_weight(vehicle, cfg):
+    """The cold start's SQP takes damped steps (companion.control.nmpc._COLD_DAMPING): from 4.4 m
+    off the path with the position weight at 30, full Gauss-Newton steps swung the thrusts
+    between their bounds from one QP to the next and a QP failed within 10 iterations (HPIPM
+    status 2), so the controller had no plan at all; with half steps every tick of the first
+    0.3 s has one, within the thrust bounds, and the vehicle heads for the path."""
+    stiff = dataclasses.replace(cfg, nmpc=dataclasses.replace(
+        cfg.nmpc, Q1=(30.0, 30.0, 30.0) + tuple(cfg.nmpc.Q1[3:]), max_cpu_time=10.0))
+    tr, x0 = _far_start()
+    ctrl = TrackingController(vehicle, stiff, tr, use_l1=False)
+    res = _fly(ctrl, stiff, x0, 0.3)
+    assert all(r.ok for r in res), [r.status for r in res if not r.ok][:3]
+    lo, hi = ctrl.nmpc.input_bounds
+    F = np.array([r.f for r in res])
+    assert np.all(F >= lo[0] - 1e-6) and np.all(F <= hi[0] + 1e-6)
+    # the first wrench pushes towards the path's start (the reference at t = 0 is behind x0)
+    towards = tr.position(0.0) - x0[:3]
+    assert float(np.dot(res[0].tau[:3], towards)) > 0.0

@@ -91,13 +91,18 @@ tracking: &tracking
   # Beyond the paper: the input cost on tau - tau_ff (tau_ff = inverse dynamics of the
   # controller's model along the reference), so that the wrench needed to follow the
   # reference is not penalised and the NMPC does not lag. N = 20, dt = 0.05 s (a 1 s look-ahead).
+  # Q1's position weight is 30, not the paper's 20: the feed-forward knows no current, so the
+  # plan's stiffness sets how far a current pushes the vehicle off the path. Full campaign
+  # (config/campaigns/full.yaml, with the cold start's half steps): feasible runs failed NMPC
+  # 15 -> 5 and L1 + NMPC 15 -> 12 of 404; paired mean error after the start, current or model
+  # error, 0.291 -> 0.242 m and 0.124 -> 0.098 m (README, "Robustness campaigns").
   control_dt: 0.005
   nmpc: &tracking_nmpc
     solver: ipopt
     N: 20
     dt: 0.05
     substeps: 1
-    Q1: [20, 20, 20, 20, 20, 20]
+    Q1: [30, 30, 30, 20, 20, 20]
     Q2: [20, 20, 20, 20, 20, 20]
     input_weight_units: normalised
     input_cost: feedforward
